@@ -1,0 +1,106 @@
+import math
+
+import numpy as np
+import torch
+
+from trident_ppo_lstm import Agent, evaluate_sequences, focal_loss, load_agent, save_checkpoint, Args
+
+OBS_DIM, ACT_DIM, HIDDEN, T, B = 17, 6, 32, 16, 6
+
+
+def sequences_with_boundaries():
+    obs = torch.randn(T, B, OBS_DIM)
+    starts = torch.zeros(T, B)
+    starts[0] = 1
+    starts[5, 1] = 1  # sequence 1: a new episode begins at step 5
+    starts[3, 4] = starts[11, 4] = 1  # sequence 4: two boundaries
+    return obs, starts
+
+
+def test_focal_loss_matches_its_formula():
+    logits = torch.tensor([2.0, -1.0, 0.3, -3.0])
+    labels = torch.tensor([1.0, 1.0, 0.0, 0.0])
+    alpha, gamma = 0.25, 2.0
+    expected = []
+    for z, y in zip(logits.tolist(), labels.tolist()):
+        p = 1 / (1 + math.exp(-z))
+        p_t = p if y == 1 else 1 - p
+        alpha_t = alpha if y == 1 else 1 - alpha
+        expected.append(-alpha_t * (1 - p_t) ** gamma * math.log(p_t))
+    torch.testing.assert_close(focal_loss(logits, labels, alpha, gamma), torch.tensor(expected))
+
+
+def test_focal_loss_with_gamma_zero_and_alpha_half_is_half_bce():
+    logits, labels = torch.randn(50), (torch.rand(50) > 0.5).float()
+    bce = torch.nn.functional.binary_cross_entropy_with_logits(logits, labels, reduction="none")
+    torch.testing.assert_close(focal_loss(logits, labels, 0.5, 0.0), 0.5 * bce)
+
+
+def test_rollout_step_resets_the_lstm_state_at_an_episode_start():
+    agent = Agent(OBS_DIM, ACT_DIM, HIDDEN)
+    x = torch.randn(3, OBS_DIM)
+    stale = (torch.randn(1, 3, HIDDEN), torch.randn(1, 3, HIDDEN))
+    phi_reset, _ = agent.step_lstm(x, stale, torch.tensor([1.0, 0.0, 1.0]))
+    phi_fresh, _ = agent.step_lstm(x, agent.zero_state(3), torch.zeros(3))
+    phi_stale, _ = agent.step_lstm(x, stale, torch.zeros(3))
+    torch.testing.assert_close(phi_reset[[0, 2]], phi_fresh[[0, 2]])
+    torch.testing.assert_close(phi_reset[1], phi_stale[1])
+    assert not torch.allclose(phi_reset[1], phi_fresh[1])
+
+
+def test_tbptt_unroll_resets_the_state_inside_a_sequence():
+    agent = Agent(OBS_DIM, ACT_DIM, HIDDEN)
+    obs, starts = sequences_with_boundaries()
+    with torch.no_grad():
+        features = agent.unroll(obs, starts)
+        after_boundary = agent.lstm(obs[5:, 1:2])[0]  # episode that starts at step 5, from a zero state
+    torch.testing.assert_close(features[5:, 1:2], after_boundary)
+
+
+def test_fused_unroll_equals_masked_step_loop_in_values_and_gradients():
+    agent = Agent(OBS_DIM, ACT_DIM, HIDDEN)
+    for obs, starts in [sequences_with_boundaries(), (torch.randn(T, B, OBS_DIM), torch.zeros(T, B))]:
+        fast = agent.unroll(obs, starts)
+        slow = agent.unroll_masked_loop(obs, starts, agent.zero_state(B))[0]
+        torch.testing.assert_close(fast, slow, rtol=1e-5, atol=1e-6)
+        weights = torch.randn_like(fast)
+        grads_fast = torch.autograd.grad((fast * weights).sum(), list(agent.lstm.parameters()))
+        grads_slow = torch.autograd.grad((slow * weights).sum(), list(agent.lstm.parameters()))
+        for gf, gs in zip(grads_fast, grads_slow):
+            torch.testing.assert_close(gf, gs, rtol=1e-4, atol=1e-5)
+
+
+def test_ratio_is_one_at_the_first_minibatch():
+    agent = Agent(OBS_DIM, ACT_DIM, HIDDEN)
+    obs, starts = sequences_with_boundaries()
+    with torch.no_grad():
+        features = agent.unroll(obs, starts)
+        actions = agent.action_dist(features).sample()
+        _, old_logprob, _, old_value = evaluate_sequences(agent, obs, starts, actions)  # whole batch, as after the rollout
+    for mb in (np.array([4, 0, 2]), np.array([1, 3, 5])):  # minibatches mixing fused and looped sequences
+        _, new_logprob, _, new_value = evaluate_sequences(agent, obs[:, mb], starts[:, mb], actions[:, mb])
+        ratio = (new_logprob - old_logprob[:, mb]).exp()
+        torch.testing.assert_close(ratio, torch.ones_like(ratio), rtol=0, atol=1e-5)
+        torch.testing.assert_close(new_value, old_value[:, mb], rtol=1e-5, atol=1e-6)
+
+
+def test_checkpoint_round_trip_gives_the_same_actions(tmp_path):
+    agent = Agent(OBS_DIM, ACT_DIM, HIDDEN)
+    agent.update_obs_rms(torch.randn(100, OBS_DIM) * 2 + 3)
+    path = tmp_path / "trident.pt"
+    save_checkpoint(str(path), agent, Args(hidden=HIDDEN), global_step=123, iteration=4)
+    assert not (tmp_path / "trident.pt.tmp").exists()
+    raw = torch.load(path, weights_only=True)  # plain data, no code
+    assert raw["algo"] == "trident_ppo_lstm" and raw["global_step"] == 123 and raw["env_id"] == "HalfCheetah-v5"
+    assert {"torch", "gymnasium", "mujoco", "numpy"} <= set(raw["versions"])
+    rebuilt, _ = load_agent(str(path))
+    obs_raw = torch.randn(T, 4, OBS_DIM) * 2 + 3
+    starts = torch.zeros(T, 4)
+    with torch.no_grad():
+        for net in (agent, rebuilt):
+            net.eval()
+        a1 = agent.action_dist(agent.unroll(agent.normalize(obs_raw), starts)).mean
+        a2 = rebuilt.action_dist(rebuilt.unroll(rebuilt.normalize(obs_raw), starts)).mean
+        logit1 = agent.detect(agent.unroll(agent.normalize(obs_raw), starts)[:-1], agent.normalize(obs_raw)[1:])[2]
+        logit2 = rebuilt.detect(rebuilt.unroll(rebuilt.normalize(obs_raw), starts)[:-1], rebuilt.normalize(obs_raw)[1:])[2]
+    assert torch.equal(a1, a2) and torch.equal(logit1, logit2)

@@ -1,0 +1,80 @@
+"""The script through its command line, on the real HalfCheetah-v5."""
+import glob
+import os
+import re
+import subprocess
+import sys
+
+import pytest
+import torch
+
+from conftest import script
+
+TINY = ["--num-envs", "2", "--num-steps", "64", "--seq-len", "16", "--num-minibatches", "2", "--update-epochs", "2"]
+
+
+def run(args, cwd, timeout=300):
+    return subprocess.run([sys.executable, script("trident_ppo_lstm.py"), *args], cwd=cwd, capture_output=True, text=True, timeout=timeout)
+
+
+def test_smoke_run_writes_a_checkpoint_and_tensorboard_events(tmp_path):
+    result = run([*TINY, "--total-timesteps", "2048", "--checkpoint-every", "4"], tmp_path)
+    assert result.returncode == 0, result.stderr
+    assert re.search(r"iter 16/16 step 2048 return \S+ det_acc [0-9.]+ SPS \d+", result.stdout)
+    (run_dir,) = glob.glob(str(tmp_path / "runs" / "HalfCheetah-v5__trident_ppo_lstm__1__*"))
+    assert glob.glob(os.path.join(run_dir, "events.out.tfevents.*"))
+    checkpoint = torch.load(os.path.join(run_dir, "trident.pt"), weights_only=True)
+    assert checkpoint["global_step"] == 2048 and checkpoint["args"]["eps"] == 0.15
+    assert not glob.glob(os.path.join(run_dir, "*.tmp"))
+
+
+@pytest.mark.parametrize(
+    "flags, message",
+    [
+        (["--eps", "-0.1"], "--eps must be >= 0"),
+        (["--p-attack", "1.5"], "--p-attack must be in [0, 1]"),
+        (["--seq-len", "30"], "--seq-len 30 must divide --num-steps 256"),
+        (["--num-minibatches", "3"], "--num-minibatches 3 must divide"),
+        (["--env-id", "NoSuchEnv-v0"], "--env-id 'NoSuchEnv-v0' cannot be made"),
+        (["--env-id", "CartPole-v1"], "is not a Box"),
+    ],
+)
+def test_bad_flag_exits_nonzero_with_one_line(tmp_path, flags, message):
+    result = run(flags, tmp_path, timeout=120)
+    assert result.returncode != 0
+    assert message in result.stderr
+    assert "Traceback" not in result.stderr
+    assert len(result.stderr.strip().splitlines()) == 1
+    assert not (tmp_path / "runs").exists()
+
+
+def test_non_finite_loss_stops_the_run_without_writing_a_checkpoint(tmp_path):
+    result = run([*TINY, "--total-timesteps", "1024", "--learning-rate", "1e30", "--checkpoint-every", "1"], tmp_path)
+    assert result.returncode == 1
+    assert "non-finite loss" in result.stderr and "Traceback" not in result.stderr
+    assert not glob.glob(str(tmp_path / "runs" / "*" / "trident.pt"))
+
+
+def test_checkpoint_write_is_atomic(tmp_path, monkeypatch):
+    from trident_ppo_lstm import Agent, Args, save_checkpoint
+
+    path = str(tmp_path / "trident.pt")
+    save_checkpoint(path, Agent(17, 6, 16), Args(hidden=16), global_step=1, iteration=1)
+
+    def crash(obj, f, *a, **k):
+        open(f, "wb").write(b"partial")
+        raise OSError("disk full")
+
+    monkeypatch.setattr(torch, "save", crash)
+    with pytest.raises(OSError):
+        save_checkpoint(path, Agent(17, 6, 16), Args(hidden=16), global_step=2, iteration=2)
+    assert torch.load(path, weights_only=True)["global_step"] == 1  # the last good one is intact
+
+
+def test_detection_learns_well_above_the_all_clean_baseline(tmp_path):
+    """eps 1.0 is easy to see: within ~60k steps accuracy must beat 1 - p_attack = 0.7 by a wide margin."""
+    result = run(["--eps", "1.0", "--total-timesteps", "61440", "--no-save-model"], tmp_path, timeout=600)
+    assert result.returncode == 0, result.stderr
+    accuracies = [float(a) for a in re.findall(r"det_acc ([0-9.]+)", result.stdout)]
+    assert len(accuracies) == 30
+    assert sum(accuracies[-3:]) / 3 > 0.85, accuracies

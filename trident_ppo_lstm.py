@@ -1,0 +1,591 @@
+# TRIDENT: recurrent PPO with a predictive residual detector, trained under FGSM observation attacks.
+# Paper: "TRIDENT: Integrating Predictive Residual Detection into Recurrent PPO for Adversarial
+# Robustness" (Gade et al.); the specification is Algorithm 1 in its Appendix A.2 ("Alg. 1 l.N" below).
+# Layout follows CleanRL's ppo_continuous_action.py, with ppo_atari_lstm.py's recurrent storage.
+import os
+import random
+import sys
+import time
+from dataclasses import asdict, dataclass
+from typing import Literal, Optional
+
+import gymnasium as gym
+import numpy as np
+import torch
+import torch.nn as nn
+import torch.nn.functional as F
+import tyro
+from torch.distributions import Normal
+
+ALGO = "trident_ppo_lstm"
+
+
+@dataclass
+class Args:
+    exp_name: str = ALGO
+    """the name of this experiment (part of the run name)"""
+    seed: int = 1
+    """seed of the experiment"""
+    torch_deterministic: bool = True
+    """if toggled, `torch.backends.cudnn.deterministic=True`"""
+    threads: int = 2
+    """torch intra-op threads (2 suits this project's 2-core machine; see README)"""
+    track: bool = True
+    """write tensorboard events under runs/<run_name>"""
+    save_model: bool = True
+    """write the checkpoint runs/<run_name>/trident.pt"""
+    checkpoint_every: int = 10
+    """also write the checkpoint every N iterations (0: only at the end)"""
+
+    # Algorithm specific arguments
+    env_id: str = "HalfCheetah-v5"
+    """the id of the environment"""
+    total_timesteps: int = 1_000_000
+    """total environment steps of the experiment"""
+    learning_rate: float = 3e-4
+    """the learning rate of the optimizer (alpha)"""
+    anneal_lr: bool = True
+    """linearly anneal the learning rate to 0 (Alg. 1 l.30)"""
+    num_envs: int = 8
+    """the number of parallel game environments"""
+    num_steps: int = 256
+    """the number of steps to run in each environment per policy rollout (N_steps)"""
+    gamma: float = 0.99
+    """the discount factor gamma"""
+    gae_lambda: float = 0.95
+    """the lambda for the general advantage estimation (lambda_GAE)"""
+    num_minibatches: int = 4
+    """the number of mini-batches (each holds whole T_seq sequences)"""
+    update_epochs: int = 5
+    """the K epochs to update the policy"""
+    norm_adv: bool = True
+    """toggles advantages normalization (Alg. 1 l.16)"""
+    clip_coef: float = 0.2
+    """the surrogate clipping coefficient (epsilon_clip)"""
+    clip_vloss: bool = True
+    """toggles whether or not to use a clipped loss for the value function (Alg. 1 l.21)"""
+    ent_coef: float = 0.0
+    """coefficient of the entropy (c_2)"""
+    vf_coef: float = 0.5
+    """coefficient of the value function (c_1 = 0.5 * vf_coef, as in CleanRL)"""
+    max_grad_norm: float = 0.5
+    """the maximum norm for the gradient clipping (g_max)"""
+    target_kl: Optional[float] = None
+    """the target KL divergence threshold (early stop of the epochs)"""
+
+    # TRIDENT specific arguments
+    hidden: int = 256
+    """LSTM hidden size d_h (also the width of the actor, critic and predictor heads)"""
+    log_std_init: float = -1.0
+    """initial value of the state-independent action log-std"""
+    eps: float = 0.15
+    """FGSM bound epsilon_FGSM (raw observation units by default, see --attack-space)"""
+    p_attack: float = 0.3
+    """probability that an env is attacked at a step (Alg. 1 l.6)"""
+    attack_space: Literal["raw", "normalized"] = "raw"
+    """raw: eps in raw observation units (the paper); normalized: eps in running-normalized units (SA-PPO/ATLA)"""
+    seq_len: int = 32
+    """TBPTT sequence length T_seq (must divide num_steps)"""
+    lambda_d: float = 1.0
+    """weight lambda_d of the detection loss (Alg. 1 l.26)"""
+    pred_coef: float = 0.1
+    """weight of the prediction loss inside the detection loss (Alg. 1 l.24)"""
+    focal_gamma: float = 2.0
+    """focal loss focusing parameter gamma_focal (Alg. 1 l.23)"""
+    focal_alpha: float = 0.25
+    """focal loss weight alpha on the attacked class (Alg. 1 l.23)"""
+
+    # to be filled in runtime
+    batch_size: int = 0
+    """the batch size (computed in runtime)"""
+    minibatch_size: int = 0
+    """the mini-batch size in samples (computed in runtime)"""
+    num_iterations: int = 0
+    """the number of iterations (computed in runtime)"""
+
+
+def fail(message):
+    """Bad input: one line naming the problem, exit status 2, no traceback."""
+    print(f"{os.path.basename(sys.argv[0] or ALGO)}: error: {message}", file=sys.stderr)
+    sys.exit(2)
+
+
+def check_args(args):
+    if args.eps < 0:
+        fail(f"--eps must be >= 0, got {args.eps}")
+    if not 0.0 <= args.p_attack <= 1.0:
+        fail(f"--p-attack must be in [0, 1], got {args.p_attack}")
+    for name in ("num_envs", "num_steps", "seq_len", "num_minibatches", "update_epochs", "hidden", "threads"):
+        if getattr(args, name) < 1:
+            fail(f"--{name.replace('_', '-')} must be >= 1, got {getattr(args, name)}")
+    if args.num_steps % args.seq_len != 0:
+        fail(f"--seq-len {args.seq_len} must divide --num-steps {args.num_steps}")
+    num_sequences = args.num_envs * args.num_steps // args.seq_len
+    if num_sequences % args.num_minibatches != 0:
+        fail(f"--num-minibatches {args.num_minibatches} must divide the {num_sequences} sequences "
+             f"(num_envs * num_steps / seq_len)")
+    if args.total_timesteps < args.num_envs * args.num_steps:
+        fail(f"--total-timesteps {args.total_timesteps} is less than one rollout ({args.num_envs * args.num_steps})")
+    if args.learning_rate <= 0 or args.max_grad_norm <= 0 or args.checkpoint_every < 0:
+        fail("--learning-rate and --max-grad-norm must be > 0, --checkpoint-every >= 0")
+    if not (0 <= args.gamma <= 1 and 0 <= args.gae_lambda <= 1 and 0 <= args.focal_alpha <= 1):
+        fail("--gamma, --gae-lambda and --focal-alpha must be in [0, 1]")
+
+
+def check_env(env_id):
+    """Fail with one line on an unknown env id or spaces TRIDENT cannot handle."""
+    try:
+        env = gym.make(env_id)
+    except Exception as e:  # gymnasium raises several error types for a bad id
+        fail(f"--env-id {env_id!r} cannot be made: {e}")
+    obs_space, act_space = env.observation_space, env.action_space
+    env.close()
+    if not isinstance(act_space, gym.spaces.Box):
+        fail(f"--env-id {env_id}: action space {act_space} is not a Box (TRIDENT is for continuous control)")
+    if not isinstance(obs_space, gym.spaces.Box) or len(obs_space.shape) != 1:
+        fail(f"--env-id {env_id}: observation space {obs_space} is not a flat Box")
+
+
+def make_env(env_id, gamma):
+    def thunk():
+        env = gym.make(env_id)
+        env = gym.wrappers.RecordEpisodeStatistics(env)  # raw returns, before reward scaling
+        env = gym.wrappers.NormalizeReward(env, gamma=gamma)
+        env = gym.wrappers.TransformReward(env, lambda reward: np.clip(reward, -10, 10))
+        return env  # no observation wrapper: normalization lives inside the Agent (Alg. 1 note 1)
+
+    return thunk
+
+
+def layer_init(layer, std=np.sqrt(2), bias_const=0.0):
+    torch.nn.init.orthogonal_(layer.weight, std)
+    torch.nn.init.constant_(layer.bias, bias_const)
+    return layer
+
+
+class Agent(nn.Module):
+    """Shared LSTM backbone f_theta feeding actor, critic and the predictive detector (g_phi, d_phi).
+
+    Observations enter raw; the running normalization is part of the agent, so an attack on the raw
+    observation is differentiated through it and a checkpoint carries its statistics.
+    """
+
+    def __init__(self, obs_dim, act_dim, hidden=256, log_std_init=-1.0, clip_obs=10.0):
+        super().__init__()
+        self.obs_dim, self.act_dim, self.hidden, self.clip_obs = obs_dim, act_dim, hidden, clip_obs
+        # running mean/var of the clean raw observations (Welford merge, as gymnasium's NormalizeObservation)
+        self.register_buffer("obs_mean", torch.zeros(obs_dim))
+        self.register_buffer("obs_var", torch.ones(obs_dim))
+        self.register_buffer("obs_count", torch.tensor(1e-4))
+        self.lstm = nn.LSTM(obs_dim, hidden)  # f_theta
+        for name, param in self.lstm.named_parameters():
+            if "bias" in name:
+                nn.init.constant_(param, 0)
+            elif "weight" in name:
+                nn.init.orthogonal_(param, 1.0)
+        self.actor_mean = nn.Sequential(  # pi_theta: mean through tanh
+            layer_init(nn.Linear(hidden, hidden)), nn.Tanh(), layer_init(nn.Linear(hidden, act_dim), std=0.01), nn.Tanh()
+        )
+        self.actor_logstd = nn.Parameter(torch.full((1, act_dim), log_std_init))  # state-independent
+        self.critic = nn.Sequential(layer_init(nn.Linear(hidden, hidden)), nn.Tanh(), layer_init(nn.Linear(hidden, 1), std=1.0))
+        self.predictor = nn.Sequential(  # g_phi(Phi_{t-1}) -> s_hat_t, normalized observation space
+            layer_init(nn.Linear(hidden, hidden)), nn.Tanh(), layer_init(nn.Linear(hidden, obs_dim), std=0.01)
+        )
+        self.residual_analyzer = nn.Sequential(  # d_phi(res_t) -> attack logit
+            layer_init(nn.Linear(obs_dim, 64)), nn.Tanh(), layer_init(nn.Linear(64, 64)), nn.Tanh(), layer_init(nn.Linear(64, 1), std=1.0)
+        )
+
+    # --- observation normalization -------------------------------------------------------------
+    def normalize(self, obs_raw):
+        return torch.clamp((obs_raw - self.obs_mean) / torch.sqrt(self.obs_var + 1e-8), -self.clip_obs, self.clip_obs)
+
+    @torch.no_grad()
+    def update_obs_rms(self, obs_raw):  # obs_raw: (batch, obs_dim) clean observations
+        batch_mean, batch_var, batch_count = obs_raw.mean(0), obs_raw.var(0, unbiased=False), obs_raw.shape[0]
+        delta, total = batch_mean - self.obs_mean, self.obs_count + batch_count
+        m2 = self.obs_var * self.obs_count + batch_var * batch_count + delta.square() * self.obs_count * batch_count / total
+        self.obs_mean += delta * batch_count / total
+        self.obs_var.copy_(m2 / total)
+        self.obs_count.copy_(total)
+
+    # --- backbone ------------------------------------------------------------------------------
+    def zero_state(self, batch):
+        return (torch.zeros(1, batch, self.hidden), torch.zeros(1, batch, self.hidden))
+
+    def step_lstm(self, obs_norm, lstm_state, episode_start):
+        """One step for a batch of envs. obs_norm (B, obs_dim), episode_start (B,) in {0, 1}.
+        The state is zeroed where a new episode starts (Alg. 1 l.13). Returns Phi_t (B, d_h), (h, c)."""
+        keep = (1.0 - episode_start).view(1, -1, 1)
+        out, lstm_state = self.lstm(obs_norm.unsqueeze(0), (lstm_state[0] * keep, lstm_state[1] * keep))
+        return out[0], lstm_state
+
+    def unroll_masked_loop(self, obs_norm, starts, lstm_state):
+        """Reference TBPTT unroll: a step loop with the state reset where starts[t] = 1.
+        obs_norm (T, B, obs_dim), starts (T, B). Returns Phi (T, B, d_h), final state."""
+        features = []
+        for t in range(obs_norm.shape[0]):
+            phi, lstm_state = self.step_lstm(obs_norm[t], lstm_state, starts[t])
+            features.append(phi)
+        return torch.stack(features), lstm_state
+
+    def unroll(self, obs_norm, starts):
+        """TBPTT unroll from a zero state (Alg. 1 l.19): fused nn.LSTM over the sequences with no episode
+        boundary inside, the masked step loop over the rest. Equal to unroll_masked_loop (tested).
+        obs_norm (T, B, obs_dim), starts (T, B). Returns Phi (T, B, d_h)."""
+        has_boundary = starts[1:].any(0)  # starts[0] is moot: every sequence begins at a zero state
+        if not has_boundary.any():
+            return self.lstm(obs_norm)[0]
+        features = obs_norm.new_empty(obs_norm.shape[0], obs_norm.shape[1], self.hidden)
+        fused = ~has_boundary
+        if fused.any():
+            features[:, fused] = self.lstm(obs_norm[:, fused])[0]
+        looped = has_boundary.nonzero().squeeze(1)
+        features[:, looped] = self.unroll_masked_loop(obs_norm[:, looped], starts[:, looped], self.zero_state(len(looped)))[0]
+        return features
+
+    # --- heads ---------------------------------------------------------------------------------
+    def get_value(self, features):
+        return self.critic(features).squeeze(-1)
+
+    def action_dist(self, features):
+        mean = self.actor_mean(features)
+        return Normal(mean, self.actor_logstd.expand_as(mean).exp())
+
+    def detect(self, prev_features, obs_norm):
+        """s_hat_t = g_phi(Phi_{t-1}); res_t = s_t - s_hat_t; logit of P(attacked) = d_phi(res_t) (Alg. 1 l.22)."""
+        obs_pred = self.predictor(prev_features)
+        residual = obs_norm - obs_pred
+        return obs_pred, residual, self.residual_analyzer(residual).squeeze(-1)
+
+
+def fgsm_attack(agent, obs_raw, lstm_state, episode_start, eps, attack_mask, attack_space="raw"):
+    """Alg. 1 l.6-9: FGSM on -V in raw observation space, one batched backward for every attacked env.
+
+    The gradient flows through the normalization and the LSTM from each env's current state; the
+    state is not advanced (the new state is thrown away). obs_raw (B, obs_dim), attack_mask (B,) bool.
+    Returns the observation the agent sees: s_raw + eps * sign(g) where attacked, s_raw elsewhere.
+    """
+    idx = attack_mask.nonzero().squeeze(1)
+    if len(idx) == 0 or eps == 0:
+        return obs_raw
+    obs = obs_raw[idx].clone().requires_grad_(True)
+    with torch.enable_grad():
+        features, _ = agent.step_lstm(agent.normalize(obs), (lstm_state[0][:, idx], lstm_state[1][:, idx]), episode_start[idx])
+        (grad,) = torch.autograd.grad(-agent.get_value(features).sum(), obs)  # envs independent: grad of sum = per-env grads
+    delta = eps * grad.sign()
+    if attack_space == "normalized":  # eps in normalized units: scale the step back to raw by sqrt(Var[s])
+        delta = delta * torch.sqrt(agent.obs_var + 1e-8)
+    attacked = obs_raw.clone()
+    attacked[idx] += delta
+    return attacked
+
+
+def compute_gae(rewards, values, starts, next_value, next_start, gamma, gae_lambda):
+    """Alg. 1 l.16. rewards, values, starts: (num_steps, num_envs); starts[t] = 1 when obs[t] begins an
+    episode, so the episode ended at step t - 1. Truncated steps carry their bootstrap in the reward."""
+    num_steps = rewards.shape[0]
+    advantages = torch.zeros_like(rewards)
+    lastgaelam = 0
+    for t in reversed(range(num_steps)):
+        if t == num_steps - 1:
+            nextnonterminal, nextvalues = 1.0 - next_start, next_value
+        else:
+            nextnonterminal, nextvalues = 1.0 - starts[t + 1], values[t + 1]
+        delta = rewards[t] + gamma * nextvalues * nextnonterminal - values[t]
+        advantages[t] = lastgaelam = delta + gamma * gae_lambda * nextnonterminal * lastgaelam
+    return advantages, advantages + values
+
+
+def focal_loss(logits, labels, alpha=0.25, gamma=2.0):
+    """Alg. 1 l.23, per element: alpha_t (1 - p_t)^gamma BCE, alpha on the attacked class (y = 1)."""
+    bce = F.binary_cross_entropy_with_logits(logits, labels, reduction="none")
+    p = torch.sigmoid(logits)
+    p_t = labels * p + (1 - labels) * (1 - p)
+    alpha_t = labels * alpha + (1 - labels) * (1 - alpha)
+    return alpha_t * (1 - p_t) ** gamma * bce
+
+
+def evaluate_sequences(agent, obs_norm, starts, actions):
+    """The update's forward over whole TBPTT sequences (T, B, ...): used for the old log-probs and values
+    after the rollout and for the new ones in each minibatch, so the first ratio is exactly 1."""
+    features = agent.unroll(obs_norm, starts)
+    dist = agent.action_dist(features)
+    return features, dist.log_prob(actions).sum(-1), dist.entropy().sum(-1), agent.get_value(features)
+
+
+def save_checkpoint(path, agent, args, global_step, iteration):
+    """Atomic: write a temp file then rename, so a crash leaves the last good checkpoint."""
+    import mujoco
+
+    checkpoint = {
+        "algo": ALGO,
+        "args": asdict(args),
+        "state_dict": agent.state_dict(),
+        "obs_rms": {"mean": agent.obs_mean, "var": agent.obs_var, "count": agent.obs_count},
+        "env_id": args.env_id,
+        "obs_dim": agent.obs_dim,
+        "act_dim": agent.act_dim,
+        "hidden": agent.hidden,
+        "versions": {"torch": str(torch.__version__), "gymnasium": str(gym.__version__), "mujoco": str(mujoco.__version__),
+                     "numpy": str(np.__version__), "python": sys.version.split()[0]},
+        "global_step": global_step,
+        "iteration": iteration,
+    }
+    tmp = f"{path}.tmp"
+    torch.save(checkpoint, tmp)
+    os.replace(tmp, path)
+
+
+def load_agent(path):
+    """Rebuild an Agent from a checkpoint (data only: weights_only=True). Returns (agent, checkpoint)."""
+    checkpoint = torch.load(path, map_location="cpu", weights_only=True)
+    if not isinstance(checkpoint, dict) or checkpoint.get("algo") != ALGO:
+        raise ValueError(f"{path} is not a {ALGO} checkpoint")
+    agent = Agent(checkpoint["obs_dim"], checkpoint["act_dim"], checkpoint["hidden"], checkpoint["args"]["log_std_init"])
+    agent.load_state_dict(checkpoint["state_dict"])
+    return agent.eval(), checkpoint
+
+
+if __name__ == "__main__":
+    args = tyro.cli(Args)
+    check_args(args)
+    check_env(args.env_id)
+    args.batch_size = args.num_envs * args.num_steps
+    num_sequences = args.batch_size // args.seq_len
+    sequences_per_minibatch = num_sequences // args.num_minibatches
+    args.minibatch_size = sequences_per_minibatch * args.seq_len
+    args.num_iterations = args.total_timesteps // args.batch_size
+    run_name = f"{args.env_id}__{args.exp_name}__{args.seed}__{int(time.time())}"
+    run_dir = os.path.join("runs", run_name)
+    os.makedirs(run_dir, exist_ok=True)
+    checkpoint_path = os.path.join(run_dir, "trident.pt")
+    writer = None
+    if args.track:
+        from torch.utils.tensorboard import SummaryWriter
+
+        writer = SummaryWriter(run_dir)
+        writer.add_text("hyperparameters", "|param|value|\n|-|-|\n" + "\n".join(f"|{k}|{v}|" for k, v in vars(args).items()))
+
+    # TRY NOT TO MODIFY: seeding
+    random.seed(args.seed)
+    np.random.seed(args.seed)
+    torch.manual_seed(args.seed)
+    torch.backends.cudnn.deterministic = args.torch_deterministic
+    torch.set_num_threads(args.threads)
+    torch.distributions.Distribution.set_default_validate_args(False)  # per-step checks cost time, prove nothing here
+    attack_rng = np.random.default_rng(args.seed)
+
+    # env setup: same-step autoreset, so obs after a done is the new episode's first and the finished
+    # episode's last observation is in info["final_obs"] (gymnasium 1.x)
+    envs = gym.vector.SyncVectorEnv(
+        [make_env(args.env_id, args.gamma) for _ in range(args.num_envs)], autoreset_mode=gym.vector.AutoresetMode.SAME_STEP
+    )
+    obs_dim, act_dim = envs.single_observation_space.shape[0], envs.single_action_space.shape[0]
+    action_low, action_high = envs.single_action_space.low, envs.single_action_space.high
+
+    agent = Agent(obs_dim, act_dim, args.hidden, args.log_std_init)  # Alg. 1 l.1
+    optimizer = torch.optim.Adam(agent.parameters(), lr=args.learning_rate, eps=1e-5)
+
+    # ALGO Logic: storage setup. Convention: starts[t] = 1 when obs[t] is the first observation of an
+    # episode (the previous one ended at t - 1, by termination or by truncation). A truncated episode is
+    # not terminal: its step reward gets gamma * V(final_obs) added, so GAE may then cut at the boundary.
+    obs = torch.zeros((args.num_steps, args.num_envs, obs_dim))  # normalized, as the agent saw it (Alg. 1 l.12)
+    clean_obs = torch.zeros((args.num_steps, args.num_envs, obs_dim))  # normalized clean obs: the predictor's target
+    actions = torch.zeros((args.num_steps, args.num_envs, act_dim))
+    rewards = torch.zeros((args.num_steps, args.num_envs))
+    starts = torch.zeros((args.num_steps, args.num_envs))
+    attack_labels = torch.zeros((args.num_steps, args.num_envs))  # y_t
+    rollout_features = torch.zeros((args.num_steps, args.num_envs, args.hidden))  # Phi_t with full history
+
+    # TRY NOT TO MODIFY: start the game
+    global_step = 0
+    start_time = time.time()
+    next_obs_np, _ = envs.reset(seed=[args.seed + i for i in range(args.num_envs)])
+    next_obs = torch.as_tensor(next_obs_np, dtype=torch.float32)
+    next_start = torch.ones(args.num_envs)
+    lstm_state = agent.zero_state(args.num_envs)  # h_0 = 0 (Alg. 1 l.3)
+    prev_features = torch.zeros(args.num_envs, args.hidden)  # Phi_{t-1} at the rollout's first step
+    episodic_returns = []
+
+    for iteration in range(1, args.num_iterations + 1):  # Alg. 1 l.2
+        if args.anneal_lr:
+            frac = 1.0 - (iteration - 1.0) / args.num_iterations
+            optimizer.param_groups[0]["lr"] = frac * args.learning_rate
+        first_prev_features = prev_features
+        rollout_time = time.time()
+
+        # ---- Rollout with FGSM attacks (Alg. 1 l.4-15) ----
+        for step in range(args.num_steps):
+            global_step += args.num_envs
+            agent.update_obs_rms(next_obs)  # statistics of clean observations only
+            attack_mask = torch.from_numpy(attack_rng.random(args.num_envs) < args.p_attack)  # Alg. 1 l.6
+            obs_seen = fgsm_attack(agent, next_obs, lstm_state, next_start, args.eps, attack_mask, args.attack_space)  # l.7-8
+            with torch.no_grad():
+                obs_norm = agent.normalize(obs_seen)  # l.10
+                features, lstm_state = agent.step_lstm(obs_norm, lstm_state, next_start)
+                action = agent.action_dist(features).sample()
+            obs[step] = obs_norm
+            clean_obs[step] = agent.normalize(next_obs)
+            actions[step] = action
+            starts[step] = next_start
+            attack_labels[step] = attack_mask.float()
+            rollout_features[step] = features
+
+            # TRY NOT TO MODIFY: execute the game and log data (l.11)
+            next_obs_np, reward, terminations, truncations, infos = envs.step(np.clip(action.numpy(), action_low, action_high))
+            reward = torch.as_tensor(reward, dtype=torch.float32)
+            if truncations.any():  # bootstrap a time-limit cut with V(final_obs) under the episode's own state
+                idx = np.nonzero(truncations & ~terminations)[0]
+                final_obs = torch.as_tensor(np.stack(infos["final_obs"][idx]), dtype=torch.float32)
+                with torch.no_grad():
+                    final_features, _ = agent.step_lstm(
+                        agent.normalize(final_obs), (lstm_state[0][:, idx], lstm_state[1][:, idx]), torch.zeros(len(idx))
+                    )
+                    reward[idx] += args.gamma * agent.get_value(final_features)
+            rewards[step] = reward
+            next_obs = torch.as_tensor(next_obs_np, dtype=torch.float32)
+            next_start = torch.as_tensor(np.logical_or(terminations, truncations), dtype=torch.float32)  # l.13
+            if "final_info" in infos and "episode" in infos["final_info"]:
+                finished = infos["final_info"]["_episode"]
+                for r, l in zip(infos["final_info"]["episode"]["r"][finished], infos["final_info"]["episode"]["l"][finished]):
+                    episodic_returns.append(float(r))
+                    if writer:
+                        writer.add_scalar("charts/episodic_return", r, global_step)
+                        writer.add_scalar("charts/episodic_length", l, global_step)
+        prev_features = features
+        rollout_time = time.time() - rollout_time
+
+        # ---- Detection during the rollout (logged, never acted on): Phi_{t-1} with full history ----
+        with torch.no_grad():
+            prev_phi = torch.cat([first_prev_features.unsqueeze(0), rollout_features[:-1]])  # (num_steps, num_envs, d_h)
+            _, residual, logits = agent.detect(prev_phi, obs)
+            has_prev = starts == 0  # no Phi_{t-1} of the same episode at an episode start
+            flagged, truth = (logits > 0)[has_prev], attack_labels[has_prev].bool()
+            tp, fp = (flagged & truth).sum().item(), (flagged & ~truth).sum().item()
+            tn, fn = (~flagged & ~truth).sum().item(), (~flagged & truth).sum().item()
+            residual_norm = residual.norm(dim=-1)[has_prev]
+            det_accuracy = (tp + tn) / max(tp + tn + fp + fn, 1)
+
+        # ---- Old log-probs and values, computed as the update computes them (TBPTT, zero state) ----
+        # (num_steps, num_envs, ...) -> (seq_len, num_sequences, ...): env e's k-th chunk is sequence k * num_envs + e
+        def to_sequences(x):
+            return x.reshape(args.num_steps // args.seq_len, args.seq_len, args.num_envs, *x.shape[2:]).transpose(0, 1).reshape(
+                args.seq_len, num_sequences, *x.shape[2:]
+            )
+
+        def from_sequences(x):
+            return x.reshape(args.seq_len, args.num_steps // args.seq_len, args.num_envs).transpose(0, 1).reshape(
+                args.num_steps, args.num_envs
+            )
+
+        b_obs, b_clean_obs, b_actions = to_sequences(obs), to_sequences(clean_obs), to_sequences(actions)
+        b_starts, b_labels = to_sequences(starts), to_sequences(attack_labels)
+        with torch.no_grad():
+            _, b_logprobs, _, b_values = evaluate_sequences(agent, b_obs, b_starts, b_actions)
+            values = from_sequences(b_values)
+            next_features, _ = agent.step_lstm(agent.normalize(next_obs), lstm_state, next_start)
+            next_value = agent.get_value(next_features)
+            advantages, returns = compute_gae(rewards, values, starts, next_value, next_start, args.gamma, args.gae_lambda)
+        b_advantages, b_returns = to_sequences(advantages), to_sequences(returns)
+        # the predictor needs Phi_{t-1} of the same episode inside the sequence
+        b_has_prev = torch.cat([torch.zeros(1, num_sequences), 1.0 - b_starts[1:]])  # (seq_len, num_sequences)
+
+        # ---- Optimizing the policy, value and detector (Alg. 1 l.17-29) ----
+        update_time = time.time()
+        seq_inds = np.arange(num_sequences)
+        clipfracs = []
+        for epoch in range(args.update_epochs):
+            np.random.shuffle(seq_inds)
+            for start in range(0, num_sequences, sequences_per_minibatch):
+                mb = seq_inds[start : start + sequences_per_minibatch]  # whole sequences (Alg. 1 l.18)
+                features, newlogprob, entropy, newvalue = evaluate_sequences(agent, b_obs[:, mb], b_starts[:, mb], b_actions[:, mb])
+                logratio = newlogprob - b_logprobs[:, mb]
+                ratio = logratio.exp()
+                with torch.no_grad():
+                    old_approx_kl = (-logratio).mean()
+                    approx_kl = ((ratio - 1) - logratio).mean()
+                    clipfracs += [((ratio - 1.0).abs() > args.clip_coef).float().mean().item()]
+
+                mb_advantages = b_advantages[:, mb]
+                if args.norm_adv:
+                    mb_advantages = (mb_advantages - mb_advantages.mean()) / (mb_advantages.std() + 1e-8)
+
+                # Policy loss (l.20)
+                pg_loss1 = -mb_advantages * ratio
+                pg_loss2 = -mb_advantages * torch.clamp(ratio, 1 - args.clip_coef, 1 + args.clip_coef)
+                pg_loss = torch.max(pg_loss1, pg_loss2).mean()
+                entropy_loss = entropy.mean()
+
+                # Value loss (l.21)
+                if args.clip_vloss:
+                    v_loss_unclipped = (newvalue - b_returns[:, mb]) ** 2
+                    v_clipped = b_values[:, mb] + torch.clamp(newvalue - b_values[:, mb], -args.clip_coef, args.clip_coef)
+                    v_loss_clipped = (v_clipped - b_returns[:, mb]) ** 2
+                    v_loss = 0.5 * torch.max(v_loss_unclipped, v_loss_clipped).mean()
+                else:
+                    v_loss = 0.5 * ((newvalue - b_returns[:, mb]) ** 2).mean()
+
+                # Detection loss (l.22-25): s_hat_t from detach(Phi_{t-1}), t = 1..T-1 of each sequence
+                obs_pred, _, det_logits = agent.detect(features[:-1].detach(), b_obs[1:, mb])
+                has_prev = b_has_prev[1:, mb]
+                num_valid = has_prev.sum().clamp(min=1)
+                focal = (focal_loss(det_logits, b_labels[1:, mb], args.focal_alpha, args.focal_gamma) * has_prev).sum() / num_valid
+                pred_loss = (((obs_pred - b_clean_obs[1:, mb]) ** 2).mean(-1) * has_prev).sum() / num_valid
+                detect_loss = focal + args.pred_coef * pred_loss
+
+                loss = pg_loss - args.ent_coef * entropy_loss + v_loss * args.vf_coef + args.lambda_d * detect_loss  # l.26
+                if not torch.isfinite(loss):
+                    print(f"error: non-finite loss at iteration {iteration} (policy {pg_loss.item()}, value {v_loss.item()}, "
+                          f"detect {detect_loss.item()}); stopping, the last good checkpoint is kept", file=sys.stderr)
+                    sys.exit(1)
+
+                optimizer.zero_grad()  # l.27
+                loss.backward()
+                nn.utils.clip_grad_norm_(agent.parameters(), args.max_grad_norm)
+                optimizer.step()
+
+            if args.target_kl is not None and approx_kl > args.target_kl:
+                break
+        update_time = time.time() - update_time
+
+        y_pred, y_true = b_values.flatten().numpy(), b_returns.flatten().numpy()
+        var_y = np.var(y_true)
+        explained_var = np.nan if var_y == 0 else 1 - np.var(y_true - y_pred) / var_y
+        sps = int(global_step / (time.time() - start_time))
+        recent_return = np.mean(episodic_returns[-10:]) if episodic_returns else float("nan")
+
+        # TRY NOT TO MODIFY: record rewards for plotting purposes
+        if writer:
+            writer.add_scalar("charts/learning_rate", optimizer.param_groups[0]["lr"], global_step)
+            writer.add_scalar("losses/value_loss", v_loss.item(), global_step)
+            writer.add_scalar("losses/policy_loss", pg_loss.item(), global_step)
+            writer.add_scalar("losses/entropy", entropy_loss.item(), global_step)
+            writer.add_scalar("losses/old_approx_kl", old_approx_kl.item(), global_step)
+            writer.add_scalar("losses/approx_kl", approx_kl.item(), global_step)
+            writer.add_scalar("losses/clipfrac", np.mean(clipfracs), global_step)
+            writer.add_scalar("losses/explained_variance", explained_var, global_step)
+            writer.add_scalar("losses/focal_loss", focal.item(), global_step)
+            writer.add_scalar("losses/pred_loss", pred_loss.item(), global_step)
+            writer.add_scalar("detection/accuracy", det_accuracy, global_step)
+            writer.add_scalar("detection/precision", tp / max(tp + fp, 1), global_step)
+            writer.add_scalar("detection/recall", tp / max(tp + fn, 1), global_step)
+            writer.add_scalar("detection/false_positive_rate", fp / max(fp + tn, 1), global_step)
+            if (~truth).any():
+                writer.add_scalar("detection/residual_norm_clean", residual_norm[~truth].mean().item(), global_step)
+            if truth.any():
+                writer.add_scalar("detection/residual_norm_attacked", residual_norm[truth].mean().item(), global_step)
+            writer.add_scalar("charts/SPS", sps, global_step)
+            writer.add_scalar("charts/rollout_seconds", rollout_time, global_step)
+            writer.add_scalar("charts/update_seconds", update_time, global_step)
+        print(f"iter {iteration}/{args.num_iterations} step {global_step} return {recent_return:.1f} "
+              f"det_acc {det_accuracy:.3f} SPS {sps}", flush=True)
+
+        if args.save_model and args.checkpoint_every and iteration % args.checkpoint_every == 0:
+            save_checkpoint(checkpoint_path, agent, args, global_step, iteration)
+
+    if args.save_model:
+        save_checkpoint(checkpoint_path, agent, args, global_step, args.num_iterations)
+        print(f"model saved to {checkpoint_path}")
+    envs.close()
+    if writer:
+        writer.close()
