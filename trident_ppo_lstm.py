@@ -86,6 +86,8 @@ class Args:
     """raw: eps in raw observation units (the paper); normalized: eps in running-normalized units (SA-PPO/ATLA)"""
     seq_len: int = 32
     """TBPTT sequence length T_seq (must divide num_steps)"""
+    tbptt_init: Literal["stored", "zero"] = "stored"
+    """state each TBPTT sequence starts from: stored (the rollout's detached state at that step) or zero (Alg. 1 l.19 read literally; see README)"""
     lambda_d: float = 1.0
     """weight lambda_d of the detection loss (Alg. 1 l.26)"""
     pred_coef: float = 0.1
@@ -228,19 +230,24 @@ class Agent(nn.Module):
             features.append(phi)
         return torch.stack(features), lstm_state
 
-    def unroll(self, obs_norm, starts):
-        """TBPTT unroll from a zero state (Alg. 1 l.19): fused nn.LSTM over the sequences with no episode
-        boundary inside, the masked step loop over the rest. Equal to unroll_masked_loop (tested).
-        obs_norm (T, B, obs_dim), starts (T, B). Returns Phi (T, B, d_h)."""
-        has_boundary = starts[1:].any(0)  # starts[0] is moot: every sequence begins at a zero state
+    def unroll(self, obs_norm, starts, init_state=None):
+        """TBPTT unroll (Alg. 1 l.19) from init_state (zero if None): fused nn.LSTM over the sequences with
+        no episode boundary after their first step, the masked step loop over the rest. Equal to
+        unroll_masked_loop (tested). obs_norm (T, B, obs_dim), starts (T, B), init_state (1, B, d_h) x 2.
+        Returns Phi (T, B, d_h)."""
+        if init_state is None:
+            init_state = self.zero_state(obs_norm.shape[1])
+        keep = (1.0 - starts[0]).view(1, -1, 1)  # a sequence that opens an episode starts from zero
+        h0, c0 = init_state[0] * keep, init_state[1] * keep
+        has_boundary = starts[1:].any(0)
         if not has_boundary.any():
-            return self.lstm(obs_norm)[0]
+            return self.lstm(obs_norm, (h0, c0))[0]
         features = obs_norm.new_empty(obs_norm.shape[0], obs_norm.shape[1], self.hidden)
         fused = ~has_boundary
         if fused.any():
-            features[:, fused] = self.lstm(obs_norm[:, fused])[0]
+            features[:, fused] = self.lstm(obs_norm[:, fused], (h0[:, fused], c0[:, fused]))[0]
         looped = has_boundary.nonzero().squeeze(1)
-        features[:, looped] = self.unroll_masked_loop(obs_norm[:, looped], starts[:, looped], self.zero_state(len(looped)))[0]
+        features[:, looped] = self.unroll_masked_loop(obs_norm[:, looped], starts[:, looped], (h0[:, looped], c0[:, looped]))[0]
         return features
 
     # --- heads ---------------------------------------------------------------------------------
@@ -305,10 +312,10 @@ def focal_loss(logits, labels, alpha=0.25, gamma=2.0):
     return alpha_t * (1 - p_t) ** gamma * bce
 
 
-def evaluate_sequences(agent, obs_norm, starts, actions):
+def evaluate_sequences(agent, obs_norm, starts, actions, init_state=None):
     """The update's forward over whole TBPTT sequences (T, B, ...): used for the old log-probs and values
     after the rollout and for the new ones in each minibatch, so the first ratio is exactly 1."""
-    features = agent.unroll(obs_norm, starts)
+    features = agent.unroll(obs_norm, starts, init_state)
     dist = agent.action_dist(features)
     return features, dist.log_prob(actions).sum(-1), dist.entropy().sum(-1), agent.get_value(features)
 
@@ -396,6 +403,9 @@ if __name__ == "__main__":
     starts = torch.zeros((args.num_steps, args.num_envs))
     attack_labels = torch.zeros((args.num_steps, args.num_envs))  # y_t
     rollout_features = torch.zeros((args.num_steps, args.num_envs, args.hidden))  # Phi_t with full history
+    num_chunks = args.num_steps // args.seq_len
+    chunk_h = torch.zeros((num_chunks, args.num_envs, args.hidden))  # LSTM state entering each sequence's first step
+    chunk_c = torch.zeros((num_chunks, args.num_envs, args.hidden))
 
     # TRY NOT TO MODIFY: start the game
     global_step = 0
@@ -417,6 +427,8 @@ if __name__ == "__main__":
         # ---- Rollout with FGSM attacks (Alg. 1 l.4-15) ----
         for step in range(args.num_steps):
             global_step += args.num_envs
+            if step % args.seq_len == 0:
+                chunk_h[step // args.seq_len], chunk_c[step // args.seq_len] = lstm_state[0][0], lstm_state[1][0]
             agent.update_obs_rms(next_obs)  # statistics of clean observations only
             attack_mask = torch.from_numpy(attack_rng.random(args.num_envs) < args.p_attack)  # Alg. 1 l.6
             obs_seen = fgsm_attack(agent, next_obs, lstm_state, next_start, args.eps, attack_mask, args.attack_space)  # l.7-8
@@ -480,8 +492,12 @@ if __name__ == "__main__":
 
         b_obs, b_clean_obs, b_actions = to_sequences(obs), to_sequences(clean_obs), to_sequences(actions)
         b_starts, b_labels = to_sequences(starts), to_sequences(attack_labels)
+        if args.tbptt_init == "stored":  # (num_chunks, num_envs, d_h) -> (1, num_sequences, d_h), same order
+            b_init = (chunk_h.reshape(1, num_sequences, args.hidden), chunk_c.reshape(1, num_sequences, args.hidden))
+        else:
+            b_init = agent.zero_state(num_sequences)
         with torch.no_grad():
-            _, b_logprobs, _, b_values = evaluate_sequences(agent, b_obs, b_starts, b_actions)
+            _, b_logprobs, _, b_values = evaluate_sequences(agent, b_obs, b_starts, b_actions, b_init)
             values = from_sequences(b_values)
             next_features, _ = agent.step_lstm(agent.normalize(next_obs), lstm_state, next_start)
             next_value = agent.get_value(next_features)
@@ -498,8 +514,10 @@ if __name__ == "__main__":
             np.random.shuffle(seq_inds)
             for start in range(0, num_sequences, sequences_per_minibatch):
                 mb = seq_inds[start : start + sequences_per_minibatch]  # whole sequences (Alg. 1 l.18)
-                features, newlogprob, entropy, newvalue = evaluate_sequences(agent, b_obs[:, mb], b_starts[:, mb], b_actions[:, mb])
-                logratio = newlogprob - b_logprobs[:, mb]
+                mb_init = (b_init[0][:, mb], b_init[1][:, mb])
+                features, newlogprob, entropy, newvalue = evaluate_sequences(agent, b_obs[:, mb], b_starts[:, mb], b_actions[:, mb], mb_init)
+                # cap: a ratio above e^20 (an action the old policy all but excluded) carries no gradient, not inf * 0 = NaN
+                logratio = (newlogprob - b_logprobs[:, mb]).clamp(max=20.0)
                 ratio = logratio.exp()
                 with torch.no_grad():
                     old_approx_kl = (-logratio).mean()

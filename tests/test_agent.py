@@ -1,6 +1,7 @@
 import math
 
 import numpy as np
+import pytest
 import torch
 
 from trident_ppo_lstm import Agent, evaluate_sequences, focal_loss, load_agent, save_checkpoint, Args
@@ -52,16 +53,26 @@ def test_tbptt_unroll_resets_the_state_inside_a_sequence():
     agent = Agent(OBS_DIM, ACT_DIM, HIDDEN)
     obs, starts = sequences_with_boundaries()
     with torch.no_grad():
-        features = agent.unroll(obs, starts)
-        after_boundary = agent.lstm(obs[5:, 1:2])[0]  # episode that starts at step 5, from a zero state
-    torch.testing.assert_close(features[5:, 1:2], after_boundary)
+        for init in (None, stored_state()):
+            features = agent.unroll(obs, starts, init)
+            after_boundary = agent.lstm(obs[5:, 1:2])[0]  # episode that starts at step 5, from a zero state
+            torch.testing.assert_close(features[5:, 1:2], after_boundary)
+            torch.testing.assert_close(features[:, 0:1], agent.lstm(obs[:, 0:1])[0])  # starts[0] = 1: stored state dropped
+
+
+def stored_state():
+    return torch.randn(1, B, HIDDEN), torch.randn(1, B, HIDDEN)
 
 
 def test_fused_unroll_equals_masked_step_loop_in_values_and_gradients():
     agent = Agent(OBS_DIM, ACT_DIM, HIDDEN)
-    for obs, starts in [sequences_with_boundaries(), (torch.randn(T, B, OBS_DIM), torch.zeros(T, B))]:
-        fast = agent.unroll(obs, starts)
-        slow = agent.unroll_masked_loop(obs, starts, agent.zero_state(B))[0]
+    no_boundary_starts = torch.zeros(T, B)
+    no_boundary_starts[0, 2] = 1  # one sequence opens an episode: its stored state must be dropped
+    cases = [(*sequences_with_boundaries(), None), (torch.randn(T, B, OBS_DIM), torch.zeros(T, B), None),
+             (*sequences_with_boundaries(), stored_state()), (torch.randn(T, B, OBS_DIM), no_boundary_starts, stored_state())]
+    for obs, starts, init in cases:
+        fast = agent.unroll(obs, starts, init)
+        slow = agent.unroll_masked_loop(obs, starts, init or agent.zero_state(B))[0]
         torch.testing.assert_close(fast, slow, rtol=1e-5, atol=1e-6)
         weights = torch.randn_like(fast)
         grads_fast = torch.autograd.grad((fast * weights).sum(), list(agent.lstm.parameters()))
@@ -70,15 +81,18 @@ def test_fused_unroll_equals_masked_step_loop_in_values_and_gradients():
             torch.testing.assert_close(gf, gs, rtol=1e-4, atol=1e-5)
 
 
-def test_ratio_is_one_at_the_first_minibatch():
+@pytest.mark.parametrize("init", [None, "stored"])
+def test_ratio_is_one_at_the_first_minibatch(init):
     agent = Agent(OBS_DIM, ACT_DIM, HIDDEN)
     obs, starts = sequences_with_boundaries()
+    init = stored_state() if init else agent.zero_state(B)
     with torch.no_grad():
-        features = agent.unroll(obs, starts)
+        features = agent.unroll(obs, starts, init)
         actions = agent.action_dist(features).sample()
-        _, old_logprob, _, old_value = evaluate_sequences(agent, obs, starts, actions)  # whole batch, as after the rollout
+        _, old_logprob, _, old_value = evaluate_sequences(agent, obs, starts, actions, init)  # whole batch, as after the rollout
     for mb in (np.array([4, 0, 2]), np.array([1, 3, 5])):  # minibatches mixing fused and looped sequences
-        _, new_logprob, _, new_value = evaluate_sequences(agent, obs[:, mb], starts[:, mb], actions[:, mb])
+        mb_init = (init[0][:, mb], init[1][:, mb])
+        _, new_logprob, _, new_value = evaluate_sequences(agent, obs[:, mb], starts[:, mb], actions[:, mb], mb_init)
         ratio = (new_logprob - old_logprob[:, mb]).exp()
         torch.testing.assert_close(ratio, torch.ones_like(ratio), rtol=0, atol=1e-5)
         torch.testing.assert_close(new_value, old_value[:, mb], rtol=1e-5, atol=1e-6)
@@ -104,3 +118,26 @@ def test_checkpoint_round_trip_gives_the_same_actions(tmp_path):
         logit1 = agent.detect(agent.unroll(agent.normalize(obs_raw), starts)[:-1], agent.normalize(obs_raw)[1:])[2]
         logit2 = rebuilt.detect(rebuilt.unroll(rebuilt.normalize(obs_raw), starts)[:-1], rebuilt.normalize(obs_raw)[1:])[2]
     assert torch.equal(a1, a2) and torch.equal(logit1, logit2)
+
+
+def test_stored_state_unroll_reproduces_the_rollout_features():
+    """--tbptt-init stored: each sequence restarts from the rollout's state, so the update sees the
+    features the acting policy saw (a zero state mid-episode does not)."""
+    agent = Agent(OBS_DIM, ACT_DIM, HIDDEN)
+    obs = torch.randn(2 * T, 3, OBS_DIM)
+    starts = torch.zeros(2 * T, 3)
+    starts[0] = 1
+    starts[T + 4, 0] = 1  # env 0: an episode boundary inside the second sequence
+    state, rollout, stored = agent.zero_state(3), [], []
+    with torch.no_grad():
+        for t in range(2 * T):
+            if t % T == 0:
+                stored.append(state)
+            phi, state = agent.step_lstm(obs[t], state, starts[t])
+            rollout.append(phi)
+        rollout = torch.stack(rollout)
+        for k in range(2):
+            chunk = slice(k * T, (k + 1) * T)
+            torch.testing.assert_close(agent.unroll(obs[chunk], starts[chunk], stored[k]), rollout[chunk], rtol=1e-5, atol=1e-6)
+        zero_start = agent.unroll(obs[T:], starts[T:])
+    assert not torch.allclose(zero_start[:, 1:], rollout[T:, 1:], atol=1e-3)
