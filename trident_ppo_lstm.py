@@ -148,15 +148,21 @@ def check_env(env_id):
         fail(f"--env-id {env_id}: observation space {obs_space} is not a flat Box")
 
 
-def make_env(env_id, gamma):
+def make_env(env_id):
     def thunk():
-        env = gym.make(env_id)
-        env = gym.wrappers.RecordEpisodeStatistics(env)  # raw returns, before reward scaling
-        env = gym.wrappers.NormalizeReward(env, gamma=gamma)
-        env = gym.wrappers.TransformReward(env, lambda reward: np.clip(reward, -10, 10))
-        return env  # no observation wrapper: normalization lives inside the Agent (Alg. 1 note 1)
+        return gym.make(env_id, disable_env_checker=True)  # checked once by check_env
 
     return thunk
+
+
+def make_envs(env_id, num_envs, gamma):
+    """Same-step autoreset: the obs after a done is the new episode's first, the finished episode's last
+    is info["final_obs"] (gymnasium 1.x). Episode statistics and CleanRL's reward scaling run batched
+    over all envs. No observation wrapper: normalization lives inside the Agent (Alg. 1 note 1)."""
+    envs = gym.vector.SyncVectorEnv([make_env(env_id) for _ in range(num_envs)], autoreset_mode=gym.vector.AutoresetMode.SAME_STEP)
+    envs = gym.wrappers.vector.RecordEpisodeStatistics(envs)  # raw returns, before reward scaling
+    envs = gym.wrappers.vector.NormalizeReward(envs, gamma=gamma)
+    return gym.wrappers.vector.ClipReward(envs, -10, 10)
 
 
 def layer_init(layer, std=np.sqrt(2), bias_const=0.0):
@@ -203,7 +209,7 @@ class Agent(nn.Module):
 
     @torch.no_grad()
     def update_obs_rms(self, obs_raw):  # obs_raw: (batch, obs_dim) clean observations
-        batch_mean, batch_var, batch_count = obs_raw.mean(0), obs_raw.var(0, unbiased=False), obs_raw.shape[0]
+        (batch_var, batch_mean), batch_count = torch.var_mean(obs_raw, dim=0, correction=0), obs_raw.shape[0]
         delta, total = batch_mean - self.obs_mean, self.obs_count + batch_count
         m2 = self.obs_var * self.obs_count + batch_var * batch_count + delta.square() * self.obs_count * batch_count / total
         self.obs_mean += delta * batch_count / total
@@ -221,6 +227,15 @@ class Agent(nn.Module):
         out, lstm_state = self.lstm(obs_norm.unsqueeze(0), (lstm_state[0] * keep, lstm_state[1] * keep))
         return out[0], lstm_state
 
+    def lstm_cell(self, obs_norm, hh, c_prev):
+        """The nn.LSTM step written out (gate order i, f, g, o), for the rollout's fast path.
+        hh = W_hh h_{t-1} + b_hh + b_ih, (B, 4 d_h). Returns h_t, c_t and the gates (for dV/ds)."""
+        i, f, g, o = torch.addmm(hh, obs_norm, self.lstm.weight_ih_l0.t()).chunk(4, 1)
+        i, f, g, o = i.sigmoid(), f.sigmoid(), g.tanh(), o.sigmoid()
+        c = torch.addcmul(f * c_prev, i, g)
+        tanh_c = c.tanh()
+        return o * tanh_c, c, (i, f, g, o, tanh_c)
+
     def unroll_masked_loop(self, obs_norm, starts, lstm_state):
         """Reference TBPTT unroll: a step loop with the state reset where starts[t] = 1.
         obs_norm (T, B, obs_dim), starts (T, B). Returns Phi (T, B, d_h), final state."""
@@ -231,24 +246,33 @@ class Agent(nn.Module):
         return torch.stack(features), lstm_state
 
     def unroll(self, obs_norm, starts, init_state=None):
-        """TBPTT unroll (Alg. 1 l.19) from init_state (zero if None): fused nn.LSTM over the sequences with
-        no episode boundary after their first step, the masked step loop over the rest. Equal to
+        """TBPTT unroll (Alg. 1 l.19) from init_state (zero if None) in one fused nn.LSTM call. Equal to
         unroll_masked_loop (tested). obs_norm (T, B, obs_dim), starts (T, B), init_state (1, B, d_h) x 2.
         Returns Phi (T, B, d_h)."""
+        T, B = starts.shape
         if init_state is None:
-            init_state = self.zero_state(obs_norm.shape[1])
+            init_state = self.zero_state(B)
         keep = (1.0 - starts[0]).view(1, -1, 1)  # a sequence that opens an episode starts from zero
         h0, c0 = init_state[0] * keep, init_state[1] * keep
-        has_boundary = starts[1:].any(0)
-        if not has_boundary.any():
+        if not starts[1:].any():
             return self.lstm(obs_norm, (h0, c0))[0]
-        features = obs_norm.new_empty(obs_norm.shape[0], obs_norm.shape[1], self.hidden)
-        fused = ~has_boundary
-        if fused.any():
-            features[:, fused] = self.lstm(obs_norm[:, fused], (h0[:, fused], c0[:, fused]))[0]
-        looped = has_boundary.nonzero().squeeze(1)
-        features[:, looped] = self.unroll_masked_loop(obs_norm[:, looped], starts[:, looped], (h0[:, looped], c0[:, looped]))[0]
-        return features
+        # Episode starts inside: cut every sequence there into segments, left-align the S segments in a
+        # (T, S) batch (the first segment of each sequence keeps its initial state, the others start at
+        # zero) and run them in one call. The LSTM is causal: the padding after a segment's end never
+        # reaches that segment's outputs, and nothing is read from it.
+        begins = starts.t().reshape(-1).clone()  # (B*T,), sequence-major: 1 where a segment begins
+        begins[::T] = 1
+        b_idx, t_idx = torch.arange(B).repeat_interleave(T), torch.arange(T).repeat(B)
+        segment = begins.cumsum(0).long() - 1  # the segment of each (b, t)
+        first_t = t_idx[begins.bool()]  # (S,) where each segment begins
+        pos = t_idx - first_t[segment]  # position of (b, t) inside its segment
+        padded = obs_norm.new_zeros(T, len(first_t), obs_norm.shape[2])
+        padded[pos, segment] = obs_norm[t_idx, b_idx]
+        opens = (first_t == 0).nonzero().squeeze(1)  # the first segment of each sequence, in order of b
+        h_init = h0.new_zeros(1, len(first_t), self.hidden).index_copy(1, opens, h0)
+        c_init = c0.new_zeros(1, len(first_t), self.hidden).index_copy(1, opens, c0)
+        out = self.lstm(padded, (h_init, c_init))[0]
+        return out[pos, segment].reshape(B, T, self.hidden).transpose(0, 1)
 
     # --- heads ---------------------------------------------------------------------------------
     def get_value(self, features):
@@ -263,6 +287,18 @@ class Agent(nn.Module):
         obs_pred = self.predictor(prev_features)
         residual = obs_norm - obs_pred
         return obs_pred, residual, self.residual_analyzer(residual).squeeze(-1)
+
+
+class PhaseTimer:
+    """Wall-clock seconds per phase of the loop; lap(phase) books the time since the previous lap."""
+
+    def __init__(self):
+        self.seconds, self.last = {}, time.perf_counter()
+
+    def lap(self, phase):
+        now = time.perf_counter()
+        self.seconds[phase] = self.seconds.get(phase, 0.0) + now - self.last
+        self.last = now
 
 
 def fgsm_attack(agent, obs_raw, lstm_state, episode_start, eps, attack_mask, attack_space="raw"):
@@ -285,6 +321,38 @@ def fgsm_attack(agent, obs_raw, lstm_state, episode_start, eps, attack_mask, att
     attacked = obs_raw.clone()
     attacked[idx] += delta
     return attacked
+
+
+@torch.no_grad()
+def attack_and_step(agent, obs_raw, lstm_state, episode_start, eps, attack_mask, attack_space="raw"):
+    """The rollout's fast path for Alg. 1 l.6-10: fgsm_attack, then normalize and step_lstm, in one pass
+    with the gradient of V written out (no autograd): dV/ds through the critic (Linear-Tanh-Linear), the
+    LSTM cell and the normalization clamp. W_hh h_{t-1} is computed once for the gradient and the step.
+    Equal to the autograd reference (tested). Returns obs_seen_raw, obs_norm (what the agent saw),
+    clean_norm, Phi_t (B, d_h) and the new state."""
+    keep = (1.0 - episode_start).unsqueeze(1)  # state zeroed at an episode start (l.13)
+    h_prev, c_prev = lstm_state[0][0] * keep, lstm_state[1][0] * keep
+    lstm = agent.lstm
+    hh = torch.addmm(lstm.bias_ih_l0 + lstm.bias_hh_l0, h_prev, lstm.weight_hh_l0.t())
+    z = (obs_raw - agent.obs_mean) * torch.rsqrt(agent.obs_var + 1e-8)
+    clean_norm = z.clamp(-agent.clip_obs, agent.clip_obs)
+    obs_seen, obs_norm = obs_raw, clean_norm
+    if eps > 0 and attack_mask.any():
+        h, _, (i, f, g, o, tanh_c) = agent.lstm_cell(clean_norm, hh, c_prev)
+        hidden_layer, output_layer = agent.critic[0], agent.critic[2]
+        a1 = torch.addmm(hidden_layer.bias, h, hidden_layer.weight.t()).tanh()
+        dv_dh = ((1 - a1 * a1) * output_layer.weight).mm(hidden_layer.weight)  # (B, d_h)
+        dv_dc = dv_dh * o * (1 - tanh_c * tanh_c)
+        dv_dgates = torch.cat([dv_dc * g * i * (1 - i), dv_dc * c_prev * f * (1 - f), dv_dc * i * (1 - g * g), dv_dh * tanh_c * o * (1 - o)], 1)
+        inside = (z >= -agent.clip_obs) & (z <= agent.clip_obs)  # the clamp passes gradient only inside
+        dv_ds = dv_dgates.mm(lstm.weight_ih_l0) * inside  # times 1/sqrt(Var[s]) > 0 (l.7): no change of sign
+        delta = -eps * dv_ds.sign()  # l.8: sign of the gradient of -V
+        if attack_space == "normalized":
+            delta = delta * torch.sqrt(agent.obs_var + 1e-8)
+        obs_seen = torch.where(attack_mask.unsqueeze(1), obs_raw + delta, obs_raw)
+        obs_norm = agent.normalize(obs_seen)
+    h, c, _ = agent.lstm_cell(obs_norm, hh, c_prev)  # l.10 on the observation the agent sees
+    return obs_seen, obs_norm, clean_norm, h, (h.unsqueeze(0), c.unsqueeze(0))
 
 
 def compute_gae(rewards, values, starts, next_value, next_start, gamma, gae_lambda):
@@ -364,7 +432,8 @@ if __name__ == "__main__":
     args.num_iterations = args.total_timesteps // args.batch_size
     run_name = f"{args.env_id}__{args.exp_name}__{args.seed}__{int(time.time())}"
     run_dir = os.path.join("runs", run_name)
-    os.makedirs(run_dir, exist_ok=True)
+    if args.track or args.save_model:
+        os.makedirs(run_dir, exist_ok=True)
     checkpoint_path = os.path.join(run_dir, "trident.pt")
     writer = None
     if args.track:
@@ -382,16 +451,13 @@ if __name__ == "__main__":
     torch.distributions.Distribution.set_default_validate_args(False)  # per-step checks cost time, prove nothing here
     attack_rng = np.random.default_rng(args.seed)
 
-    # env setup: same-step autoreset, so obs after a done is the new episode's first and the finished
-    # episode's last observation is in info["final_obs"] (gymnasium 1.x)
-    envs = gym.vector.SyncVectorEnv(
-        [make_env(args.env_id, args.gamma) for _ in range(args.num_envs)], autoreset_mode=gym.vector.AutoresetMode.SAME_STEP
-    )
+    # env setup
+    envs = make_envs(args.env_id, args.num_envs, args.gamma)
     obs_dim, act_dim = envs.single_observation_space.shape[0], envs.single_action_space.shape[0]
     action_low, action_high = envs.single_action_space.low, envs.single_action_space.high
 
     agent = Agent(obs_dim, act_dim, args.hidden, args.log_std_init)  # Alg. 1 l.1
-    optimizer = torch.optim.Adam(agent.parameters(), lr=args.learning_rate, eps=1e-5)
+    optimizer = torch.optim.Adam(agent.parameters(), lr=args.learning_rate, eps=1e-5, fused=True)  # fused: one kernel, not one per tensor
 
     # ALGO Logic: storage setup. Convention: starts[t] = 1 when obs[t] is the first observation of an
     # episode (the previous one ended at t - 1, by termination or by truncation). A truncated episode is
@@ -403,6 +469,17 @@ if __name__ == "__main__":
     starts = torch.zeros((args.num_steps, args.num_envs))
     attack_labels = torch.zeros((args.num_steps, args.num_envs))  # y_t
     rollout_features = torch.zeros((args.num_steps, args.num_envs, args.hidden))  # Phi_t with full history
+    # (num_steps, num_envs, ...) -> (seq_len, num_sequences, ...): env e's k-th chunk is sequence k * num_envs + e
+    def to_sequences(x):
+        return x.reshape(args.num_steps // args.seq_len, args.seq_len, args.num_envs, *x.shape[2:]).transpose(0, 1).reshape(
+            args.seq_len, num_sequences, *x.shape[2:]
+        )
+
+    def from_sequences(x):
+        return x.reshape(args.seq_len, args.num_steps // args.seq_len, args.num_envs).transpose(0, 1).reshape(
+            args.num_steps, args.num_envs
+        )
+
     num_chunks = args.num_steps // args.seq_len
     chunk_h = torch.zeros((num_chunks, args.num_envs, args.hidden))  # LSTM state entering each sequence's first step
     chunk_c = torch.zeros((num_chunks, args.num_envs, args.hidden))
@@ -410,6 +487,7 @@ if __name__ == "__main__":
     # TRY NOT TO MODIFY: start the game
     global_step = 0
     start_time = time.time()
+    timer = PhaseTimer()  # env, forward, fgsm, update, logging: the benchmark's breakdown
     next_obs_np, _ = envs.reset(seed=[args.seed + i for i in range(args.num_envs)])
     next_obs = torch.as_tensor(next_obs_np, dtype=torch.float32)
     next_start = torch.ones(args.num_envs)
@@ -422,7 +500,7 @@ if __name__ == "__main__":
             frac = 1.0 - (iteration - 1.0) / args.num_iterations
             optimizer.param_groups[0]["lr"] = frac * args.learning_rate
         first_prev_features = prev_features
-        rollout_time = time.time()
+        timer.lap("logging")
 
         # ---- Rollout with FGSM attacks (Alg. 1 l.4-15) ----
         for step in range(args.num_steps):
@@ -431,17 +509,22 @@ if __name__ == "__main__":
                 chunk_h[step // args.seq_len], chunk_c[step // args.seq_len] = lstm_state[0][0], lstm_state[1][0]
             agent.update_obs_rms(next_obs)  # statistics of clean observations only
             attack_mask = torch.from_numpy(attack_rng.random(args.num_envs) < args.p_attack)  # Alg. 1 l.6
-            obs_seen = fgsm_attack(agent, next_obs, lstm_state, next_start, args.eps, attack_mask, args.attack_space)  # l.7-8
+            timer.lap("forward")
+            # l.7-10: FGSM on -V in raw space, then the LSTM step on what the agent sees (fast path of
+            # fgsm_attack + normalize + step_lstm)
+            _, obs_norm, clean_norm, features, lstm_state = attack_and_step(
+                agent, next_obs, lstm_state, next_start, args.eps, attack_mask, args.attack_space
+            )
+            timer.lap("fgsm")
             with torch.no_grad():
-                obs_norm = agent.normalize(obs_seen)  # l.10
-                features, lstm_state = agent.step_lstm(obs_norm, lstm_state, next_start)
-                action = agent.action_dist(features).sample()
+                action = agent.action_dist(features).sample()  # a_t ~ pi_theta_old(Phi_t)
             obs[step] = obs_norm
-            clean_obs[step] = agent.normalize(next_obs)
+            clean_obs[step] = clean_norm
             actions[step] = action
             starts[step] = next_start
             attack_labels[step] = attack_mask.float()
             rollout_features[step] = features
+            timer.lap("forward")
 
             # TRY NOT TO MODIFY: execute the game and log data (l.11)
             next_obs_np, reward, terminations, truncations, infos = envs.step(np.clip(action.numpy(), action_low, action_high))
@@ -455,17 +538,18 @@ if __name__ == "__main__":
                     )
                     reward[idx] += args.gamma * agent.get_value(final_features)
             rewards[step] = reward
+            timer.lap("env")
             next_obs = torch.as_tensor(next_obs_np, dtype=torch.float32)
             next_start = torch.as_tensor(np.logical_or(terminations, truncations), dtype=torch.float32)  # l.13
-            if "final_info" in infos and "episode" in infos["final_info"]:
-                finished = infos["final_info"]["_episode"]
-                for r, l in zip(infos["final_info"]["episode"]["r"][finished], infos["final_info"]["episode"]["l"][finished]):
+            if "episode" in infos:
+                finished = infos["_episode"]
+                for r, l in zip(infos["episode"]["r"][finished], infos["episode"]["l"][finished]):
                     episodic_returns.append(float(r))
                     if writer:
                         writer.add_scalar("charts/episodic_return", r, global_step)
                         writer.add_scalar("charts/episodic_length", l, global_step)
         prev_features = features
-        rollout_time = time.time() - rollout_time
+        timer.lap("env")
 
         # ---- Detection during the rollout (logged, never acted on): Phi_{t-1} with full history ----
         with torch.no_grad():
@@ -478,18 +562,7 @@ if __name__ == "__main__":
             residual_norm = residual.norm(dim=-1)[has_prev]
             det_accuracy = (tp + tn) / max(tp + tn + fp + fn, 1)
 
-        # ---- Old log-probs and values, computed as the update computes them (TBPTT, zero state) ----
-        # (num_steps, num_envs, ...) -> (seq_len, num_sequences, ...): env e's k-th chunk is sequence k * num_envs + e
-        def to_sequences(x):
-            return x.reshape(args.num_steps // args.seq_len, args.seq_len, args.num_envs, *x.shape[2:]).transpose(0, 1).reshape(
-                args.seq_len, num_sequences, *x.shape[2:]
-            )
-
-        def from_sequences(x):
-            return x.reshape(args.seq_len, args.num_steps // args.seq_len, args.num_envs).transpose(0, 1).reshape(
-                args.num_steps, args.num_envs
-            )
-
+        # ---- Old log-probs and values, computed as the update computes them (same sequences and states) ----
         b_obs, b_clean_obs, b_actions = to_sequences(obs), to_sequences(clean_obs), to_sequences(actions)
         b_starts, b_labels = to_sequences(starts), to_sequences(attack_labels)
         if args.tbptt_init == "stored":  # (num_chunks, num_envs, d_h) -> (1, num_sequences, d_h), same order
@@ -507,7 +580,7 @@ if __name__ == "__main__":
         b_has_prev = torch.cat([torch.zeros(1, num_sequences), 1.0 - b_starts[1:]])  # (seq_len, num_sequences)
 
         # ---- Optimizing the policy, value and detector (Alg. 1 l.17-29) ----
-        update_time = time.time()
+        timer.lap("update")  # detection metrics, old log-probs, GAE
         seq_inds = np.arange(num_sequences)
         clipfracs = []
         for epoch in range(args.update_epochs):
@@ -559,12 +632,12 @@ if __name__ == "__main__":
 
                 optimizer.zero_grad()  # l.27
                 loss.backward()
-                nn.utils.clip_grad_norm_(agent.parameters(), args.max_grad_norm)
+                nn.utils.clip_grad_norm_(agent.parameters(), args.max_grad_norm, foreach=True)
                 optimizer.step()
 
             if args.target_kl is not None and approx_kl > args.target_kl:
                 break
-        update_time = time.time() - update_time
+        timer.lap("update")
 
         y_pred, y_true = b_values.flatten().numpy(), b_returns.flatten().numpy()
         var_y = np.var(y_true)
@@ -593,8 +666,8 @@ if __name__ == "__main__":
             if truth.any():
                 writer.add_scalar("detection/residual_norm_attacked", residual_norm[truth].mean().item(), global_step)
             writer.add_scalar("charts/SPS", sps, global_step)
-            writer.add_scalar("charts/rollout_seconds", rollout_time, global_step)
-            writer.add_scalar("charts/update_seconds", update_time, global_step)
+            for phase, seconds in timer.seconds.items():
+                writer.add_scalar(f"time/{phase}_seconds", seconds, global_step)
         print(f"iter {iteration}/{args.num_iterations} step {global_step} return {recent_return:.1f} "
               f"det_acc {det_accuracy:.3f} SPS {sps}", flush=True)
 
@@ -604,6 +677,9 @@ if __name__ == "__main__":
     if args.save_model:
         save_checkpoint(checkpoint_path, agent, args, global_step, args.num_iterations)
         print(f"model saved to {checkpoint_path}")
+    timer.lap("logging")
+    print("phase seconds: " + " ".join(f"{phase} {seconds:.2f}" for phase, seconds in timer.seconds.items())
+          + f" total {time.time() - start_time:.2f}")
     envs.close()
     if writer:
         writer.close()

@@ -68,8 +68,11 @@ def test_fused_unroll_equals_masked_step_loop_in_values_and_gradients():
     agent = Agent(OBS_DIM, ACT_DIM, HIDDEN)
     no_boundary_starts = torch.zeros(T, B)
     no_boundary_starts[0, 2] = 1  # one sequence opens an episode: its stored state must be dropped
+    mid_episode_obs, mid_episode_starts = sequences_with_boundaries()
+    mid_episode_starts[0, :4] = 0  # sequences 0-3 continue an episode: their first segment keeps the stored state
     cases = [(*sequences_with_boundaries(), None), (torch.randn(T, B, OBS_DIM), torch.zeros(T, B), None),
-             (*sequences_with_boundaries(), stored_state()), (torch.randn(T, B, OBS_DIM), no_boundary_starts, stored_state())]
+             (*sequences_with_boundaries(), stored_state()), (torch.randn(T, B, OBS_DIM), no_boundary_starts, stored_state()),
+             (mid_episode_obs, mid_episode_starts, stored_state())]
     for obs, starts, init in cases:
         fast = agent.unroll(obs, starts, init)
         slow = agent.unroll_masked_loop(obs, starts, init or agent.zero_state(B))[0]

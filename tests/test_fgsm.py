@@ -1,6 +1,7 @@
+import pytest
 import torch
 
-from trident_ppo_lstm import Agent, fgsm_attack
+from trident_ppo_lstm import Agent, attack_and_step, fgsm_attack
 
 OBS_DIM, ACT_DIM, NUM_ENVS, EPS = 17, 6, 8, 0.15
 
@@ -64,3 +65,26 @@ def test_batched_fgsm_equals_per_env_fgsm():
     for e in range(NUM_ENVS):
         single = fgsm_attack(agent, obs[e : e + 1], (state[0][:, e : e + 1], state[1][:, e : e + 1]), start[e : e + 1], EPS, mask[e : e + 1])
         torch.testing.assert_close(batched[e : e + 1], single)
+
+
+@pytest.mark.parametrize("attack_space", ["raw", "normalized"])
+def test_fast_rollout_step_equals_fgsm_then_lstm_step(attack_space):
+    """attack_and_step (gradient written out) == fgsm_attack (autograd) + normalize + step_lstm."""
+    agent = make_agent()
+    obs = torch.randn(NUM_ENVS, OBS_DIM) * 3
+    obs[0, 0] = 1e3  # a dimension beyond the normalization clip: no gradient flows there
+    state = random_state(NUM_ENVS)
+    start = torch.tensor([0, 1, 0, 0, 0, 1, 0, 0], dtype=torch.float32)
+    mask = torch.tensor([True, True, False, True, False, False, True, True])
+    attacked = fgsm_attack(agent, obs, state, start, EPS, mask, attack_space)
+    with torch.no_grad():
+        features, (h, c) = agent.step_lstm(agent.normalize(attacked), state, start)
+    seen, obs_norm, clean_norm, fast_features, (fast_h, fast_c) = attack_and_step(agent, obs, state, start, EPS, mask, attack_space)
+    torch.testing.assert_close(seen, attacked)
+    assert torch.all((seen - obs)[0, 0] == 0)
+    torch.testing.assert_close(obs_norm, agent.normalize(attacked))
+    torch.testing.assert_close(clean_norm, agent.normalize(obs))
+    for fast, ref in ((fast_features, features), (fast_h, h), (fast_c, c)):
+        torch.testing.assert_close(fast, ref, rtol=1e-5, atol=1e-6)
+    unattacked = attack_and_step(agent, obs, state, start, EPS, torch.zeros(NUM_ENVS, dtype=torch.bool))
+    assert torch.equal(unattacked[0], obs)

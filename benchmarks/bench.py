@@ -1,0 +1,134 @@
+"""Side-by-side training speed on HalfCheetah-v5: TRIDENT against SB3 PPO and sb3-contrib RecurrentPPO.
+
+    python benchmarks/bench.py                      # 16,384 steps each, 2 threads
+    python benchmarks/bench.py --steps 32768 --json results/benchmark.json
+
+One invocation runs, one after another, each in its own process, for the same env steps and threads:
+random-action stepping of the same vector env (the floor), TRIDENT at the reference geometry (8 envs x
+256 steps, minibatches of 512 samples, 10 epochs) with FGSM at p_attack 0.3 and detection on,
+TRIDENT with its own defaults, SB3 PPO and RecurrentPPO (LSTM 256) at the reference geometry. SPS is
+end to end: env steps / wall-clock of the training loop (envs built, imports done). Compare the ratios
+of one run, never absolute numbers across runs: this machine is noisy.
+"""
+import argparse
+import json
+import os
+import re
+import subprocess
+import sys
+import time
+
+ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
+ENV_ID = "HalfCheetah-v5"
+NUM_ENVS, NUM_STEPS, BATCH, EPOCHS = 8, 256, 512, 10  # the reference geometry
+REFERENCE_FLAGS = ["--num-envs", "8", "--num-steps", "256", "--num-minibatches", "4", "--update-epochs", "10"]
+
+
+def run_random(steps, threads):
+    import gymnasium as gym
+    import numpy as np
+
+    envs = gym.vector.SyncVectorEnv([lambda: gym.make(ENV_ID) for _ in range(NUM_ENVS)], autoreset_mode=gym.vector.AutoresetMode.SAME_STEP)
+    envs.reset(seed=0)
+    rng = np.random.default_rng(0)
+    start = time.perf_counter()
+    for _ in range(steps // NUM_ENVS):
+        envs.step(rng.uniform(-1, 1, size=(NUM_ENVS, 6)).astype(np.float32))
+    return {"sps": steps / (time.perf_counter() - start)}
+
+
+def run_sb3(steps, threads, recurrent):
+    import torch
+    from stable_baselines3.common.env_util import make_vec_env
+
+    torch.set_num_threads(threads)
+    env = make_vec_env(ENV_ID, n_envs=NUM_ENVS, seed=0)
+    common = dict(n_steps=NUM_STEPS, batch_size=BATCH, n_epochs=EPOCHS, device="cpu", seed=0, verbose=0)
+    if recurrent:
+        from sb3_contrib import RecurrentPPO
+
+        model = RecurrentPPO("MlpLstmPolicy", env, policy_kwargs=dict(lstm_hidden_size=256), **common)
+    else:
+        from stable_baselines3 import PPO
+
+        model = PPO("MlpPolicy", env, **common)
+    start = time.perf_counter()
+    model.learn(total_timesteps=steps)
+    return {"sps": model.num_timesteps / (time.perf_counter() - start)}
+
+
+def run_trident(steps, threads, reference):
+    flags = (REFERENCE_FLAGS if reference else []) + ["--total-timesteps", str(steps), "--threads", str(threads), "--no-track", "--no-save-model"]
+    out = subprocess.run([sys.executable, os.path.join(ROOT, "trident_ppo_lstm.py"), *flags], capture_output=True, text=True, check=True, cwd=ROOT)
+    sps = int(re.findall(r"SPS (\d+)", out.stdout)[-1])
+    phases = dict((k, float(v)) for k, v in re.findall(r"(\w+) ([0-9.]+)", out.stdout.split("phase seconds:")[-1]))
+    total = phases.pop("total")
+    rollout = sum(phases.get(k, 0.0) for k in ("env", "forward", "fgsm"))
+    return {"sps": sps, "rollout_sps": steps / rollout, "phase_seconds": phases, "total_seconds": total, "flags": flags}
+
+
+def child(name, steps, threads):
+    if name == "random":
+        return run_random(steps, threads)
+    if name == "sb3_ppo":
+        return run_sb3(steps, threads, recurrent=False)
+    if name == "recurrent_ppo":
+        return run_sb3(steps, threads, recurrent=True)
+    return run_trident(steps, threads, reference=(name == "trident_reference"))
+
+
+ENTRIES = ["random", "trident_reference", "trident_default", "sb3_ppo", "recurrent_ppo"]
+LABELS = {
+    "random": "random actions, same vector env (floor)",
+    "trident_reference": "TRIDENT, reference geometry (8x256, mb 512, 10 epochs)",
+    "trident_default": "TRIDENT, its defaults",
+    "sb3_ppo": "SB3 PPO MlpPolicy, reference geometry",
+    "recurrent_ppo": "sb3-contrib RecurrentPPO lstm 256, reference geometry",
+}
+
+
+def main():
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("--steps", type=int, default=16384, help="env steps per entry (a multiple of 2048)")
+    parser.add_argument("--threads", type=int, default=2, help="torch threads for every entry")
+    parser.add_argument("--only", nargs="+", choices=ENTRIES, default=ENTRIES, help="entries to run")
+    parser.add_argument("--json", help="write the results here")
+    parser.add_argument("--child", choices=ENTRIES, help=argparse.SUPPRESS)
+    args = parser.parse_args()
+    if args.steps < 2048 or args.steps % 2048:
+        parser.error(f"--steps must be a positive multiple of 2048 (one rollout at both geometries), got {args.steps}")
+    if args.threads < 1:
+        parser.error(f"--threads must be >= 1, got {args.threads}")
+    if args.child:
+        print(json.dumps(child(args.child, args.steps, args.threads)))
+        return
+
+    results = {}
+    for name in args.only:
+        proc = subprocess.run([sys.executable, __file__, "--child", name, "--steps", str(args.steps), "--threads", str(args.threads)],
+                              capture_output=True, text=True)
+        if proc.returncode != 0:
+            sys.exit(f"bench.py: {name} failed: {proc.stderr.strip().splitlines()[-1] if proc.stderr.strip() else proc.returncode}")
+        results[name] = json.loads(proc.stdout.strip().splitlines()[-1])
+        print(f"{LABELS[name]:58s} {results[name]['sps']:8.0f} SPS", flush=True)
+
+    print(f"\nsteps {args.steps} per entry, {args.threads} threads, {os.cpu_count()} cores")
+    for trident in ("trident_reference", "trident_default"):
+        if trident not in results:
+            continue
+        r = results[trident]
+        for peer in ("recurrent_ppo", "sb3_ppo"):
+            if peer in results:
+                print(f"{trident} / {peer}: {r['sps'] / results[peer]['sps']:.2f}x")
+        if "random" in results:
+            print(f"{trident} rollout SPS {r['rollout_sps']:.0f} = {r['rollout_sps'] / results['random']['sps']:.2f} x random stepping")
+        total = sum(r["phase_seconds"].values())
+        print(f"{trident} time: " + ", ".join(f"{k} {100 * v / total:.0f}%" for k, v in r["phase_seconds"].items()))
+    if args.json:
+        os.makedirs(os.path.dirname(os.path.abspath(args.json)), exist_ok=True)
+        with open(args.json, "w") as f:
+            json.dump({"steps": args.steps, "threads": args.threads, "cpu_count": os.cpu_count(), "results": results}, f, indent=1)
+
+
+if __name__ == "__main__":
+    main()
