@@ -169,3 +169,19 @@ def test_bad_checkpoint_exits_nonzero_with_one_line(tmp_path, make, message):
     result = run_eval([str(path), "--episodes", "1", "--no-progress"], tmp_path)
     assert result.returncode != 0 and message in result.stderr
     assert "Traceback" not in result.stderr and len(result.stderr.strip().splitlines()) == 1
+
+
+def test_an_agent_without_a_detector_is_evaluated_with_detection_left_empty():
+    """Ablations and SB3 baselines have no detect(): returns are reported, detection is None."""
+    from eval import evaluate
+
+    class NoDetector:  # the agent interface eval drives, minus detect()
+        def __init__(self, agent):
+            self.agent, self.obs_dim, self.obs_var = agent, agent.obs_dim, agent.obs_var
+            for name in ("normalize", "zero_state", "step_lstm", "get_value", "action_dist"):
+                setattr(self, name, getattr(agent, name))
+
+    agent = NoDetector(Agent(OBS_DIM, ACT_DIM, hidden=16))
+    result = evaluate(agent, "HalfCheetah-v5", "fgsm", episodes=1, eps=EPS, p_attack=0.3, attack_space="raw", steps=2,
+                      noise_std=None, num_envs=1, seed=5, progress=False)
+    assert result["detection"] is None and len(result["returns"]) == 1 and result["lengths"] == [1000]
