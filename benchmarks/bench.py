@@ -7,13 +7,16 @@ One invocation runs, one after another, each in its own process, for the same en
 random-action stepping of the same vector env (the floor), TRIDENT at the reference geometry (8 envs x
 256 steps, minibatches of 512 samples, 10 epochs) with FGSM at p_attack 0.3 and detection on,
 TRIDENT with its own defaults, SB3 PPO and RecurrentPPO (LSTM 256) at the reference geometry. SPS is
-end to end: env steps / wall-clock of the training loop (envs built, imports done). Compare the ratios
-of one run, never absolute numbers across runs: this machine is noisy.
+end to end: env steps / wall-clock of the training loop (envs built, imports done). The entries run
+in rounds (every entry once per round, `--repeats` rounds) and each figure is the median over its
+rounds, so a noisy minute hurts one sample of every entry rather than all samples of one. Compare the
+ratios of one run, never absolute numbers across runs: this machine is noisy.
 """
 import argparse
 import json
 import os
 import re
+import statistics
 import subprocess
 import sys
 import time
@@ -92,27 +95,36 @@ def main():
     parser.add_argument("--steps", type=int, default=16384, help="env steps per entry (a multiple of 2048)")
     parser.add_argument("--threads", type=int, default=2, help="torch threads for every entry")
     parser.add_argument("--only", nargs="+", choices=ENTRIES, default=ENTRIES, help="entries to run")
+    parser.add_argument("--repeats", type=int, default=3, help="rounds; each figure is the median over them")
     parser.add_argument("--json", help="write the results here")
     parser.add_argument("--child", choices=ENTRIES, help=argparse.SUPPRESS)
     args = parser.parse_args()
     if args.steps < 2048 or args.steps % 2048:
         parser.error(f"--steps must be a positive multiple of 2048 (one rollout at both geometries), got {args.steps}")
-    if args.threads < 1:
-        parser.error(f"--threads must be >= 1, got {args.threads}")
+    if args.threads < 1 or args.repeats < 1:
+        parser.error(f"--threads and --repeats must be >= 1, got {args.threads} and {args.repeats}")
     if args.child:
         print(json.dumps(child(args.child, args.steps, args.threads)))
         return
 
+    samples = {name: [] for name in args.only}
+    for round_ in range(args.repeats):
+        for name in args.only:
+            proc = subprocess.run([sys.executable, __file__, "--child", name, "--steps", str(args.steps), "--threads", str(args.threads)],
+                                  capture_output=True, text=True)
+            if proc.returncode != 0:
+                sys.exit(f"bench.py: {name} failed: {proc.stderr.strip().splitlines()[-1] if proc.stderr.strip() else proc.returncode}")
+            samples[name].append(json.loads(proc.stdout.strip().splitlines()[-1]))
+            print(f"round {round_ + 1}/{args.repeats} {LABELS[name]:58s} {samples[name][-1]['sps']:8.0f} SPS", flush=True)
     results = {}
-    for name in args.only:
-        proc = subprocess.run([sys.executable, __file__, "--child", name, "--steps", str(args.steps), "--threads", str(args.threads)],
-                              capture_output=True, text=True)
-        if proc.returncode != 0:
-            sys.exit(f"bench.py: {name} failed: {proc.stderr.strip().splitlines()[-1] if proc.stderr.strip() else proc.returncode}")
-        results[name] = json.loads(proc.stdout.strip().splitlines()[-1])
-        print(f"{LABELS[name]:58s} {results[name]['sps']:8.0f} SPS", flush=True)
+    for name, runs in samples.items():  # the median run of each entry, with every sample's SPS beside it
+        median = sorted(runs, key=lambda r: r["sps"])[(len(runs) - 1) // 2]
+        results[name] = {**median, "sps": statistics.median(r["sps"] for r in runs), "sps_samples": [r["sps"] for r in runs]}
+    print()
+    for name, r in results.items():
+        print(f"{LABELS[name]:58s} {r['sps']:8.0f} SPS (median of {', '.join(f'{x:.0f}' for x in r['sps_samples'])})")
 
-    print(f"\nsteps {args.steps} per entry, {args.threads} threads, {os.cpu_count()} cores")
+    print(f"\nsteps {args.steps} per entry, {args.threads} threads, {args.repeats} rounds, {os.cpu_count()} cores")
     for trident in ("trident_reference", "trident_default"):
         if trident not in results:
             continue
@@ -127,7 +139,7 @@ def main():
     if args.json:
         os.makedirs(os.path.dirname(os.path.abspath(args.json)), exist_ok=True)
         with open(args.json, "w") as f:
-            json.dump({"steps": args.steps, "threads": args.threads, "cpu_count": os.cpu_count(), "results": results}, f, indent=1)
+            json.dump({"steps": args.steps, "threads": args.threads, "repeats": args.repeats, "cpu_count": os.cpu_count(), "results": results}, f, indent=1)
 
 
 if __name__ == "__main__":
