@@ -14,6 +14,7 @@ detect(prev_features, obs_norm) -> (obs_pred, residual, logit).
 """
 import importlib
 import json
+import math
 import os
 import sys
 import time
@@ -297,11 +298,11 @@ def main(args):
         fail("give at least one checkpoint file")
     if args.episodes < 1 or args.num_envs < 1 or args.attack_steps < 1 or args.threads < 1:
         fail("--episodes, --num-envs, --attack-steps and --threads must be >= 1")
-    if args.eps is not None and args.eps < 0:
-        fail(f"--eps must be >= 0, got {args.eps}")
+    if args.eps is not None and not (math.isfinite(args.eps) and args.eps >= 0):
+        fail(f"--eps must be a finite number >= 0, got {args.eps}")
     if args.p_attack is not None and not 0 <= args.p_attack <= 1:
         fail(f"--p-attack must be in [0, 1], got {args.p_attack}")
-    if args.noise_std is not None and args.noise_std < 0:
+    if args.noise_std is not None and not (math.isfinite(args.noise_std) and args.noise_std >= 0):
         fail(f"--noise-std must be >= 0, got {args.noise_std}")
     torch.set_num_threads(args.threads)
     torch.distributions.Distribution.set_default_validate_args(False)

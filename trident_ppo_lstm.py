@@ -2,6 +2,7 @@
 # Paper: "TRIDENT: Integrating Predictive Residual Detection into Recurrent PPO for Adversarial
 # Robustness" (Gade et al.); the specification is Algorithm 1 in its Appendix A.2 ("Alg. 1 l.N" below).
 # Layout follows CleanRL's ppo_continuous_action.py, with ppo_atari_lstm.py's recurrent storage.
+import math
 import os
 import random
 import sys
@@ -113,8 +114,8 @@ def fail(message):
 
 
 def check_args(args):
-    if args.eps < 0:
-        fail(f"--eps must be >= 0, got {args.eps}")
+    if not (math.isfinite(args.eps) and args.eps >= 0):  # also refuses nan and inf
+        fail(f"--eps must be a finite number >= 0, got {args.eps}")
     if not 0.0 <= args.p_attack <= 1.0:
         fail(f"--p-attack must be in [0, 1], got {args.p_attack}")
     for name in ("num_envs", "num_steps", "seq_len", "num_minibatches", "update_epochs", "hidden", "threads"):
@@ -128,7 +129,7 @@ def check_args(args):
              f"(num_envs * num_steps / seq_len)")
     if args.total_timesteps < args.num_envs * args.num_steps:
         fail(f"--total-timesteps {args.total_timesteps} is less than one rollout ({args.num_envs * args.num_steps})")
-    if args.learning_rate <= 0 or args.max_grad_norm <= 0 or args.checkpoint_every < 0:
+    if not (args.learning_rate > 0 and args.max_grad_norm > 0) or args.checkpoint_every < 0:
         fail("--learning-rate and --max-grad-norm must be > 0, --checkpoint-every >= 0")
     if not (0 <= args.gamma <= 1 and 0 <= args.gae_lambda <= 1 and 0 <= args.focal_alpha <= 1):
         fail("--gamma, --gae-lambda and --focal-alpha must be in [0, 1]")
@@ -515,7 +516,7 @@ if __name__ == "__main__":
             _, obs_norm, clean_norm, features, lstm_state = attack_and_step(
                 agent, next_obs, lstm_state, next_start, args.eps, attack_mask, args.attack_space
             )
-            timer.lap("fgsm")
+            timer.lap("fgsm")  # the attack and the LSTM step, fused
             with torch.no_grad():
                 action = agent.action_dist(features).sample()  # a_t ~ pi_theta_old(Phi_t)
             obs[step] = obs_norm

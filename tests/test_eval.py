@@ -162,6 +162,7 @@ def test_eval_of_a_tiny_checkpoint_writes_every_field(tiny_checkpoint, tmp_path)
     (lambda p: p.write_bytes(b"not a checkpoint"), "not a readable torch checkpoint"),
     (lambda p: torch.save({"weights": torch.zeros(3)}, p), "not a checkpoint of this project"),
     (lambda p: torch.save({"algo": "dqn"}, p), "unknown algo 'dqn'"),
+    (lambda p: torch.save({"algo": "ff_ablation"}, p), "needs ff_ablation.py, which is not in this project"),
 ])
 def test_bad_checkpoint_exits_nonzero_with_one_line(tmp_path, make, message):
     path = tmp_path / "bad.pt"
