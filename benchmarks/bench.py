@@ -27,16 +27,25 @@ NUM_ENVS, NUM_STEPS, BATCH, EPOCHS = 8, 256, 512, 10  # the reference geometry
 REFERENCE_FLAGS = ["--num-envs", "8", "--num-steps", "256", "--num-minibatches", "4", "--update-epochs", "10"]
 
 
-def run_random(steps, threads):
+def run_random(steps, threads, bare=False):
+    """The floor: random actions through the vector env TRIDENT steps (make_envs: SyncVectorEnv with the
+    batched episode-statistics and reward-scaling wrappers), or through the bare SyncVectorEnv."""
     import gymnasium as gym
     import numpy as np
 
-    envs = gym.vector.SyncVectorEnv([lambda: gym.make(ENV_ID) for _ in range(NUM_ENVS)], autoreset_mode=gym.vector.AutoresetMode.SAME_STEP)
+    if bare:
+        envs = gym.vector.SyncVectorEnv([lambda: gym.make(ENV_ID) for _ in range(NUM_ENVS)], autoreset_mode=gym.vector.AutoresetMode.SAME_STEP)
+    else:
+        sys.path.insert(0, ROOT)
+        from trident_ppo_lstm import make_envs
+
+        envs = make_envs(ENV_ID, NUM_ENVS, 0.99)
     envs.reset(seed=0)
     rng = np.random.default_rng(0)
+    act_dim = envs.single_action_space.shape[0]
     start = time.perf_counter()
     for _ in range(steps // NUM_ENVS):
-        envs.step(rng.uniform(-1, 1, size=(NUM_ENVS, 6)).astype(np.float32))
+        envs.step(rng.uniform(-1, 1, size=(NUM_ENVS, act_dim)).astype(np.float32))
     return {"sps": steps / (time.perf_counter() - start)}
 
 
@@ -71,8 +80,8 @@ def run_trident(steps, threads, reference):
 
 
 def child(name, steps, threads):
-    if name == "random":
-        return run_random(steps, threads)
+    if name in ("random", "random_bare"):
+        return run_random(steps, threads, bare=(name == "random_bare"))
     if name == "sb3_ppo":
         return run_sb3(steps, threads, recurrent=False)
     if name == "recurrent_ppo":
@@ -80,9 +89,10 @@ def child(name, steps, threads):
     return run_trident(steps, threads, reference=(name == "trident_reference"))
 
 
-ENTRIES = ["random", "trident_reference", "trident_default", "sb3_ppo", "recurrent_ppo"]
+ENTRIES = ["random", "random_bare", "trident_reference", "trident_default", "sb3_ppo", "recurrent_ppo"]
 LABELS = {
-    "random": "random actions, same vector env (floor)",
+    "random": "random actions, TRIDENT's vector env (floor)",
+    "random_bare": "random actions, bare SyncVectorEnv",
     "trident_reference": "TRIDENT, reference geometry (8x256, mb 512, 10 epochs)",
     "trident_default": "TRIDENT, its defaults",
     "sb3_ppo": "SB3 PPO MlpPolicy, reference geometry",
@@ -132,8 +142,9 @@ def main():
         for peer in ("recurrent_ppo", "sb3_ppo"):
             if peer in results:
                 print(f"{trident} / {peer}: {r['sps'] / results[peer]['sps']:.2f}x")
-        if "random" in results:
-            print(f"{trident} rollout SPS {r['rollout_sps']:.0f} = {r['rollout_sps'] / results['random']['sps']:.2f} x random stepping")
+        for floor in ("random", "random_bare"):
+            if floor in results:
+                print(f"{trident} rollout SPS {r['rollout_sps']:.0f} = {r['rollout_sps'] / results[floor]['sps']:.2f} x {LABELS[floor]}")
         total = sum(r["phase_seconds"].values())
         print(f"{trident} time: " + ", ".join(f"{k} {100 * v / total:.0f}%" for k, v in r["phase_seconds"].items()))
     if args.json:

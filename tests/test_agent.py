@@ -4,7 +4,7 @@ import numpy as np
 import pytest
 import torch
 
-from trident_ppo_lstm import Agent, evaluate_sequences, focal_loss, load_agent, save_checkpoint, Args
+from trident_ppo_lstm import Agent, evaluate_sequences, focal_loss, load_agent, sample_action, save_checkpoint, Args
 
 OBS_DIM, ACT_DIM, HIDDEN, T, B = 17, 6, 32, 16, 6
 
@@ -144,3 +144,25 @@ def test_stored_state_unroll_reproduces_the_rollout_features():
             torch.testing.assert_close(agent.unroll(obs[chunk], starts[chunk], stored[k]), rollout[chunk], rtol=1e-5, atol=1e-6)
         zero_start = agent.unroll(obs[T:], starts[T:])
     assert not torch.allclose(zero_start[:, 1:], rollout[T:, 1:], atol=1e-3)
+
+
+def test_running_normalization_tracks_the_mean_and_variance_of_every_observation_seen():
+    agent = Agent(OBS_DIM, ACT_DIM, HIDDEN)
+    data = torch.randn(40, 8, OBS_DIM, dtype=torch.float64) * torch.linspace(0.5, 4, OBS_DIM, dtype=torch.float64) + 2
+    for batch in data.float():  # one rollout step of 8 envs at a time, as in training
+        agent.update_obs_rms(batch)
+    flat = data.reshape(-1, OBS_DIM)
+    assert agent.obs_count.item() == pytest.approx(320, abs=1e-3)
+    torch.testing.assert_close(agent.obs_mean.double(), flat.mean(0), rtol=1e-4, atol=1e-4)
+    torch.testing.assert_close(agent.obs_var.double(), flat.var(0, correction=0), rtol=1e-4, atol=1e-4)
+
+
+def test_rollout_sampling_is_the_policy_distributions_draw():
+    agent = Agent(OBS_DIM, ACT_DIM, HIDDEN)
+    features = torch.randn(8, HIDDEN)
+    with torch.no_grad():
+        torch.manual_seed(3)
+        expected = agent.action_dist(features).sample()
+        torch.manual_seed(3)
+        fast = sample_action(agent, features, agent.actor_logstd.exp().expand(8, ACT_DIM))
+    assert torch.equal(fast, expected)
