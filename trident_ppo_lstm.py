@@ -237,15 +237,12 @@ class Agent(nn.Module):
 
     def lstm_cell(self, obs_norm, hh, c_prev):
         """The nn.LSTM step written out (gate order i, f, g, o), for the rollout's fast path.
-        hh = W_hh h_{t-1} + b_hh + b_ih, (B, 4 d_h). Returns h_t, c_t and, for dV/ds, the activated gates
-        (B, 4 d_h) and tanh(c_t)."""
-        gates = torch.addmm(hh, obs_norm, self.lstm.weight_ih_l0.t())
-        act = gates.sigmoid()  # i, f, o; the g slot is overwritten with tanh below
-        i, f, g, o = act.chunk(4, 1)
-        g.copy_(gates[:, 2 * self.hidden : 3 * self.hidden].tanh())
+        hh = W_hh h_{t-1} + b_hh + b_ih, (B, 4 d_h). Returns h_t, c_t and the gates (for dV/ds)."""
+        i, f, g, o = torch.addmm(hh, obs_norm, self.lstm.weight_ih_l0.t()).chunk(4, 1)
+        i, f, g, o = i.sigmoid(), f.sigmoid(), g.tanh(), o.sigmoid()
         c = torch.addcmul(f * c_prev, i, g)
         tanh_c = c.tanh()
-        return o * tanh_c, c, act, tanh_c
+        return o * tanh_c, c, (i, f, g, o, tanh_c)
 
     def unroll_masked_loop(self, obs_norm, starts, lstm_state):
         """Reference TBPTT unroll: a step loop with the state reset where starts[t] = 1.
@@ -341,35 +338,28 @@ def attack_and_step(agent, obs_raw, lstm_state, episode_start, eps, attack_mask,
     LSTM cell and the normalization clamp. W_hh h_{t-1} is computed once for the gradient and the step.
     Equal to the autograd reference (tested). Returns obs_seen_raw, obs_norm (what the agent saw),
     clean_norm, Phi_t (B, d_h) and the new state."""
-    lstm, hidden, clip = agent.lstm, agent.hidden, agent.clip_obs
-    h_prev, c_prev = lstm_state[0][0], lstm_state[1][0]
-    if episode_start.any():  # state zeroed at an episode start (l.13)
-        keep = (1.0 - episode_start).unsqueeze(1)
-        h_prev, c_prev = h_prev * keep, c_prev * keep
-    hh = torch.addmm(lstm.bias_hh_l0, h_prev, lstm.weight_hh_l0.t()).add_(lstm.bias_ih_l0)
-    inv_std = torch.rsqrt(agent.obs_var + 1e-8)
-    z = (obs_raw - agent.obs_mean).mul_(inv_std)
-    clean_norm = z.clamp(-clip, clip)
+    keep = (1.0 - episode_start).unsqueeze(1)  # state zeroed at an episode start (l.13)
+    h_prev, c_prev = lstm_state[0][0] * keep, lstm_state[1][0] * keep
+    lstm = agent.lstm
+    hh = torch.addmm(lstm.bias_ih_l0 + lstm.bias_hh_l0, h_prev, lstm.weight_hh_l0.t())
+    z = (obs_raw - agent.obs_mean) * torch.rsqrt(agent.obs_var + 1e-8)
+    clean_norm = z.clamp(-agent.clip_obs, agent.clip_obs)
     obs_seen, obs_norm = obs_raw, clean_norm
     if eps > 0 and attack_mask.any():
-        h, _, act, tanh_c = agent.lstm_cell(clean_norm, hh, c_prev)
-        i, f, g, o = act.chunk(4, 1)
+        h, _, (i, f, g, o, tanh_c) = agent.lstm_cell(clean_norm, hh, c_prev)
         hidden_layer, output_layer = agent.critic[0], agent.critic[2]
-        a1 = torch.addmm(hidden_layer.bias, h, hidden_layer.weight.t()).tanh_()
-        w2 = output_layer.weight  # (1, d_h)
-        dv_dh = torch.addcmul(w2, a1.square_(), w2, value=-1).mm(hidden_layer.weight)  # (1 - a1^2) w2 W1: (B, d_h)
-        dv_dc = torch.addcmul(o, h, tanh_c, value=-1).mul_(dv_dh)  # dV/dh * o * (1 - tanh(c)^2)
-        local = act - act.square()  # sigmoid' = s (1 - s) for i, f, o ...
-        local[:, 2 * hidden : 3 * hidden] = 1 - g.square()  # ... tanh' = 1 - g^2 for g
-        upstream = torch.cat([dv_dc * g, dv_dc * c_prev, dv_dc * i, dv_dh * tanh_c], 1)  # dV/d(i, f, g, o)
-        dv_ds = upstream.mul_(local).mm(lstm.weight_ih_l0)  # times inv_std > 0 (l.7): no change of sign
-        dv_ds.masked_fill_(z.abs() > clip, 0)  # the clamp passes gradient only inside
-        delta = dv_ds.sign_().mul_(-eps)  # l.8: sign of the gradient of -V
+        a1 = torch.addmm(hidden_layer.bias, h, hidden_layer.weight.t()).tanh()
+        dv_dh = ((1 - a1 * a1) * output_layer.weight).mm(hidden_layer.weight)  # (B, d_h)
+        dv_dc = dv_dh * o * (1 - tanh_c * tanh_c)
+        dv_dgates = torch.cat([dv_dc * g * i * (1 - i), dv_dc * c_prev * f * (1 - f), dv_dc * i * (1 - g * g), dv_dh * tanh_c * o * (1 - o)], 1)
+        inside = (z >= -agent.clip_obs) & (z <= agent.clip_obs)  # the clamp passes gradient only inside
+        dv_ds = dv_dgates.mm(lstm.weight_ih_l0) * inside  # times 1/sqrt(Var[s]) > 0 (l.7): no change of sign
+        delta = -eps * dv_ds.sign()  # l.8: sign of the gradient of -V
         if attack_space == "normalized":
             delta = delta * torch.sqrt(agent.obs_var + 1e-8)
         obs_seen = torch.where(attack_mask.unsqueeze(1), obs_raw + delta, obs_raw)
-        obs_norm = (obs_seen - agent.obs_mean).mul_(inv_std).clamp_(-clip, clip)
-    h, c, _, _ = agent.lstm_cell(obs_norm, hh, c_prev)  # l.10 on the observation the agent sees
+        obs_norm = agent.normalize(obs_seen)
+    h, c, _ = agent.lstm_cell(obs_norm, hh, c_prev)  # l.10 on the observation the agent sees
     return obs_seen, obs_norm, clean_norm, h, (h.unsqueeze(0), c.unsqueeze(0))
 
 

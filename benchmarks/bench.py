@@ -4,7 +4,8 @@
     python benchmarks/bench.py --steps 32768 --json results/benchmark.json
 
 One invocation runs, one after another, each in its own process, for the same env steps and threads:
-random-action stepping of the same vector env (the floor), TRIDENT at the reference geometry (8 envs x
+random-action stepping of the vector env TRIDENT steps (make_envs: the floor) and of the bare
+SyncVectorEnv under it, TRIDENT at the reference geometry (8 envs x
 256 steps, minibatches of 512 samples, 10 epochs) with FGSM at p_attack 0.3 and detection on,
 TRIDENT with its own defaults, SB3 PPO and RecurrentPPO (LSTM 256) at the reference geometry. SPS is
 end to end: env steps / wall-clock of the training loop (envs built, imports done). The entries run
