@@ -3,7 +3,8 @@
     python benchmarks/step_micro.py [--threads 2] [--json results/step_micro.json]
 
 Times, on 8 HalfCheetah-v5 envs: the autograd FGSM reference against the written-out fast path (and a
-plain nn.LSTM step), one update minibatch (16 sequences x 32 steps), and one vector-env step with
+plain nn.LSTM step), one update minibatch (16 sequences x 32 steps), its LSTM forward and backward
+alone and one head-sized matmul (512 x 256 x 256), and one vector-env step with
 per-env Python wrappers, with the batched vector wrappers TRIDENT uses, bare, and asynchronous.
 """
 import argparse
@@ -74,6 +75,15 @@ def main():
         optimizer.step()
 
     results["update_minibatch_us"] = per_call_us(minibatch, 50)
+
+    lstm_init = (torch.randn(1, 16, 256), torch.randn(1, 16, 256))
+
+    def lstm_forward_backward():  # the minibatch's nn.LSTM alone (oneDNN), forward and backward
+        agent.lstm(seq_obs, lstm_init)[0].sum().backward()
+
+    results["update_lstm_fwd_bwd_us"] = per_call_us(lstm_forward_backward, 50)
+    a, b = torch.randn(512, 256), torch.randn(256, 256)
+    results["matmul_512x256x256_us"] = per_call_us(lambda: a @ b, 500)  # one head layer over the minibatch
 
     rng = np.random.default_rng(0)
     actions = [rng.uniform(-1, 1, (NUM_ENVS, 6)).astype(np.float32) for _ in range(2000)]

@@ -86,13 +86,14 @@ def test_detection_learns_well_above_the_all_clean_baseline(tmp_path):
 
 
 def test_benchmark_runs_its_entries_and_writes_json(tmp_path):
-    """The benchmark's plumbing (no timing is asserted): two cheap entries, one round, one rollout."""
+    """The benchmark's plumbing (no timing is asserted): the two floors and TRIDENT, one round, one rollout."""
     out = tmp_path / "bench.json"
     result = subprocess.run([sys.executable, script("benchmarks/bench.py"), "--steps", "2048", "--repeats", "1",
-                             "--only", "random", "trident_default", "--json", str(out)], capture_output=True, text=True, timeout=300)
+                             "--only", "random", "random_bare", "trident_default", "--json", str(out)], capture_output=True, text=True, timeout=300)
     assert result.returncode == 0, result.stderr
     report = json.loads(out.read_text())
     trident = report["results"]["trident_default"]
     assert set(trident["phase_seconds"]) >= {"env", "forward", "fgsm", "update"}
     assert trident["sps"] > 0 and len(trident["sps_samples"]) == 1 and report["results"]["random"]["sps"] > 0
-    assert "rollout SPS" in result.stdout
+    assert report["results"]["random_bare"]["sps"] > 0
+    assert "x random actions, TRIDENT's vector env" in result.stdout and "x random actions, bare SyncVectorEnv" in result.stdout
