@@ -166,3 +166,26 @@ def test_rollout_sampling_is_the_policy_distributions_draw():
         torch.manual_seed(3)
         fast = sample_action(agent, features, agent.actor_logstd.exp().expand(8, ACT_DIM))
     assert torch.equal(fast, expected)
+
+
+def test_fused_update_loss_equals_the_masked_step_loop_in_loss_and_every_gradient():
+    """The minibatch loss (policy, value, entropy and detection terms) through the fused unroll and through
+    the masked step loop: same loss and same gradients for every parameter, with and without boundaries."""
+    agent = Agent(OBS_DIM, ACT_DIM, HIDDEN)
+    actions, advantages, returns, labels = torch.randn(T, B, ACT_DIM), torch.randn(T, B), torch.randn(T, B), (torch.rand(T, B) < 0.3).float()
+
+    def loss_of(features, obs):
+        dist = agent.action_dist(features)
+        logprob, entropy, value = dist.log_prob(actions).sum(-1), dist.entropy().sum(-1), agent.get_value(features)
+        obs_pred, _, logits = agent.detect(features[:-1].detach(), obs[1:])
+        return ((-advantages * logprob.exp()).mean() + 0.5 * ((value - returns) ** 2).mean() - 0.01 * entropy.mean()
+                + focal_loss(logits, labels[1:]).mean() + 0.1 * ((obs_pred - obs[1:]) ** 2).mean())
+
+    for obs, starts in (sequences_with_boundaries(), (torch.randn(T, B, OBS_DIM), torch.zeros(T, B))):
+        init = stored_state()
+        fast_loss = loss_of(agent.unroll(obs, starts, init), obs)
+        slow_loss = loss_of(agent.unroll_masked_loop(obs, starts, init)[0], obs)
+        torch.testing.assert_close(fast_loss, slow_loss, rtol=1e-5, atol=1e-6)
+        params = list(agent.parameters())
+        for gf, gs in zip(torch.autograd.grad(fast_loss, params), torch.autograd.grad(slow_loss, params)):
+            torch.testing.assert_close(gf, gs, rtol=1e-4, atol=1e-5)
