@@ -5,6 +5,7 @@
 import math
 import os
 import random
+import subprocess
 import sys
 import time
 from dataclasses import asdict, dataclass
@@ -87,6 +88,8 @@ class Args:
     """raw: eps in raw observation units (the paper); normalized: eps in running-normalized units (SA-PPO/ATLA)"""
     seq_len: int = 32
     """TBPTT sequence length T_seq (must divide num_steps)"""
+    rollout_kernel: Literal["auto", "c", "torch"] = "auto"
+    """the rollout step (FGSM + LSTM step + actor mean): c = one call of kernels/rollout_step.c, compiled with gcc and tested equal to attack_and_step; torch = attack_and_step in PyTorch; auto = c where gcc builds it, else torch"""
     tbptt_init: Literal["stored", "zero"] = "stored"
     """state each TBPTT sequence starts from: stored (the rollout's detached state at that step) or zero (Alg. 1 l.19 read literally; see README)"""
     lambda_d: float = 1.0
@@ -363,11 +366,75 @@ def attack_and_step(agent, obs_raw, lstm_state, episode_start, eps, attack_mask,
     return obs_seen, obs_norm, clean_norm, h, (h.unsqueeze(0), c.unsqueeze(0))
 
 
-@torch.no_grad()
-def sample_action(agent, features, action_std):
-    """a_t ~ pi_theta_old(Phi_t) in the rollout: the draw of agent.action_dist(features).sample() (tested),
-    without building the Distribution each step. action_std: exp(log_std) as (B, act_dim), fixed per rollout."""
-    return torch.normal(agent.actor_mean(features), action_std)
+KERNEL_SOURCE = os.path.join(os.path.dirname(os.path.abspath(__file__)), "kernels", "rollout_step.c")
+
+
+def load_rollout_kernel():
+    """Compile kernels/rollout_step.c with gcc once (cached by source and CPU) and load it with ctypes.
+    Returns the C function, or raises OSError / subprocess.CalledProcessError when it cannot be built."""
+    import ctypes
+    import hashlib
+    import subprocess
+    import tempfile
+
+    with open(KERNEL_SOURCE, "rb") as f:
+        key = hashlib.sha256(f.read())
+    if os.path.exists("/proc/cpuinfo"):  # -march=native: a cached build is only good for the CPU it was made on
+        with open("/proc/cpuinfo") as f:
+            key.update(next((line for line in f if line.startswith("flags")), "").encode())
+    cache = os.path.join(os.environ.get("XDG_CACHE_HOME", os.path.expanduser("~/.cache")), "trident")
+    library = os.path.join(cache, f"rollout_step_{key.hexdigest()[:16]}.so")
+    if not os.path.exists(library):
+        os.makedirs(cache, exist_ok=True)
+        with tempfile.TemporaryDirectory(dir=cache) as tmp:
+            # -ffast-math for the vectorized expf/tanhf, at compile time only: linked with it, GCC < 13 would
+            # set flush-to-zero for the whole process and change every torch op on denormals
+            subprocess.run(["gcc", "-O3", "-march=native", "-ffast-math", "-fPIC", "-c", KERNEL_SOURCE, "-o", f"{tmp}/k.o"], check=True, capture_output=True)
+            subprocess.run(["gcc", "-shared", f"{tmp}/k.o", "-o", f"{tmp}/k.so", "-lm"], check=True, capture_output=True)
+            os.replace(f"{tmp}/k.so", library)  # atomic: a concurrent run sees no half-written library
+    kernel = ctypes.CDLL(library).rollout_step
+    kernel.restype = None
+    kernel.argtypes = [ctypes.c_int] * 4 + [ctypes.c_void_p] * 5 + [ctypes.c_float, ctypes.c_int, ctypes.c_float] + [ctypes.c_void_p] * 21
+    return kernel
+
+
+def pack_panels(w):
+    """A matrix (k, n) for the C kernel's matmuls: with n a multiple of 32, reordered into panels of 32
+    columns (n / 32, k, 32), each read front to back; otherwise (and vectors) as it is, contiguous."""
+    if w.dim() == 2 and w.shape[1] % 32 == 0:
+        return w.reshape(w.shape[0], w.shape[1] // 32, 32).transpose(0, 1).contiguous()
+    return w.contiguous()
+
+
+class RolloutKernel:
+    """attack_and_step followed by agent.actor_mean, in one call of the C kernel. Equal to them to float
+    tolerance (tests/test_kernel.py). prepare() takes the weights once per rollout (they are fixed there)."""
+
+    def __init__(self, kernel, agent, num_envs, eps, attack_space):
+        self.kernel, self.agent, self.num_envs, self.eps, self.normalized = kernel, agent, num_envs, float(eps), int(attack_space == "normalized")
+        self.work = torch.empty(num_envs * (20 * agent.hidden + 2 * agent.obs_dim))
+
+    @torch.no_grad()
+    def prepare(self):
+        agent, lstm = self.agent, self.agent.lstm
+        critic1, critic2, actor1, actor2 = agent.critic[0], agent.critic[2], agent.actor_mean[0], agent.actor_mean[2]
+        self.weights = [pack_panels(w.detach()) for w in (  # the order of the C signature; (in, out) for the matmuls
+            lstm.weight_ih_l0, lstm.weight_ih_l0.t(), lstm.weight_hh_l0.t(), lstm.bias_ih_l0 + lstm.bias_hh_l0,
+            critic1.weight, critic1.weight.t(), critic1.bias, critic2.weight, actor1.weight.t(), actor1.bias, actor2.weight.t(), actor2.bias)]
+
+    @torch.no_grad()
+    def step(self, obs_raw, lstm_state, episode_start, attack_mask):
+        """Same inputs as attack_and_step. Returns obs_seen_raw, obs_norm, clean_norm, Phi_t, (h, c), actor mean."""
+        agent, (num_envs, obs_dim) = self.agent, obs_raw.shape
+        obs_raw, h_in, c_in = obs_raw.contiguous(), lstm_state[0].contiguous(), lstm_state[1].contiguous()
+        episode_start, attack_mask = episode_start.contiguous(), attack_mask.contiguous()
+        seen, norm, clean = (torch.empty(num_envs, obs_dim) for _ in range(3))
+        h, c, mean = torch.empty(1, num_envs, agent.hidden), torch.empty(1, num_envs, agent.hidden), torch.empty(num_envs, agent.act_dim)
+        self.kernel(num_envs, obs_dim, agent.hidden, agent.act_dim, obs_raw.data_ptr(), h_in.data_ptr(), c_in.data_ptr(),
+                    episode_start.data_ptr(), attack_mask.data_ptr(), self.eps, self.normalized, agent.clip_obs,
+                    agent.obs_mean.data_ptr(), agent.obs_var.data_ptr(), *(w.data_ptr() for w in self.weights),
+                    seen.data_ptr(), norm.data_ptr(), clean.data_ptr(), h.data_ptr(), c.data_ptr(), mean.data_ptr(), self.work.data_ptr())
+        return seen, norm, clean, h[0], (h, c), mean
 
 
 def compute_gae(rewards, values, starts, next_value, next_start, gamma, gae_lambda):
@@ -440,6 +507,14 @@ if __name__ == "__main__":
     args = tyro.cli(Args)
     check_args(args)
     check_env(args.env_id)
+    c_kernel = None  # the rollout step in C, built before anything is written
+    if args.rollout_kernel != "torch":
+        try:
+            c_kernel = load_rollout_kernel()
+        except (OSError, subprocess.CalledProcessError) as e:
+            if args.rollout_kernel == "c":
+                fail(f"--rollout-kernel c: kernels/rollout_step.c cannot be built or loaded ({type(e).__name__})")
+            print(f"rollout kernel unavailable ({type(e).__name__}); using the PyTorch step (--rollout-kernel torch)", file=sys.stderr)
     args.batch_size = args.num_envs * args.num_steps
     num_sequences = args.batch_size // args.seq_len
     sequences_per_minibatch = num_sequences // args.num_minibatches
@@ -472,6 +547,7 @@ if __name__ == "__main__":
     action_low, action_high = (torch.as_tensor(b, dtype=torch.float32) for b in (envs.single_action_space.low, envs.single_action_space.high))
 
     agent = Agent(obs_dim, act_dim, args.hidden, args.log_std_init)  # Alg. 1 l.1
+    rollout_kernel = c_kernel and RolloutKernel(c_kernel, agent, args.num_envs, args.eps, args.attack_space)
     optimizer = torch.optim.Adam(agent.parameters(), lr=args.learning_rate, eps=1e-5, fused=True)  # fused: one kernel, not one per tensor
 
     # ALGO Logic: storage setup. Convention: starts[t] = 1 when obs[t] is the first observation of an
@@ -517,6 +593,8 @@ if __name__ == "__main__":
         first_prev_features = prev_features
         with torch.no_grad():  # the weights are fixed during the rollout
             action_std = agent.actor_logstd.exp().expand(args.num_envs, act_dim)
+        if rollout_kernel:
+            rollout_kernel.prepare()
         timer.lap("logging")
 
         # ---- Rollout with FGSM attacks (Alg. 1 l.4-15) ----
@@ -528,12 +606,17 @@ if __name__ == "__main__":
             attack_mask = torch.from_numpy(attack_rng.random(args.num_envs) < args.p_attack)  # Alg. 1 l.6
             timer.lap("forward")
             # l.7-10: FGSM on -V in raw space, then the LSTM step on what the agent sees (fast path of
-            # fgsm_attack + normalize + step_lstm)
-            _, obs_norm, clean_norm, features, lstm_state = attack_and_step(
-                agent, next_obs, lstm_state, next_start, args.eps, attack_mask, args.attack_space
-            )
-            timer.lap("fgsm")  # the attack and the LSTM step, fused
-            action = sample_action(agent, features, action_std)  # a_t ~ pi_theta_old(Phi_t)
+            # fgsm_attack + normalize + step_lstm), and the actor's mean
+            if rollout_kernel:  # the same in one C call
+                _, obs_norm, clean_norm, features, lstm_state, action_mean = rollout_kernel.step(next_obs, lstm_state, next_start, attack_mask)
+            else:
+                _, obs_norm, clean_norm, features, lstm_state = attack_and_step(
+                    agent, next_obs, lstm_state, next_start, args.eps, attack_mask, args.attack_space
+                )
+                with torch.no_grad():
+                    action_mean = agent.actor_mean(features)
+            timer.lap("fgsm")  # the attack, the LSTM step and the actor's mean, fused
+            action = torch.normal(action_mean, action_std)  # a_t ~ pi_theta_old(Phi_t): the draw of Normal(mean, std).sample()
             obs[step] = obs_norm
             clean_obs[step] = clean_norm
             actions[step] = action

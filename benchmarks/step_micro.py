@@ -3,7 +3,7 @@
     python benchmarks/step_micro.py [--threads 2] [--json results/step_micro.json]
 
 Times, on 8 HalfCheetah-v5 envs: the autograd FGSM reference against the written-out fast path (and a
-plain nn.LSTM step), one update minibatch (16 sequences x 32 steps), its LSTM forward and backward
+plain nn.LSTM step) and against the C rollout kernel (fast path + actor mean in one call), one update minibatch (16 sequences x 32 steps), its LSTM forward and backward
 alone and one head-sized matmul (512 x 256 x 256), and one vector-env step with
 per-env Python wrappers, with the batched vector wrappers TRIDENT uses, bare, and asynchronous.
 """
@@ -18,7 +18,7 @@ import numpy as np
 import torch
 
 sys.path.insert(0, os.path.dirname(os.path.dirname(os.path.abspath(__file__))))
-from trident_ppo_lstm import Agent, attack_and_step, evaluate_sequences, fgsm_attack, make_envs  # noqa: E402
+from trident_ppo_lstm import Agent, RolloutKernel, attack_and_step, evaluate_sequences, fgsm_attack, load_rollout_kernel, make_envs  # noqa: E402
 
 NUM_ENVS = 8
 
@@ -61,6 +61,10 @@ def main():
         results["nn_lstm_one_step_us"] = per_call_us(lambda: agent.step_lstm(agent.normalize(obs), state, start), 2000)
         results["fgsm_autograd_plus_lstm_step_us"] = per_call_us(autograd_step, 2000)
         results["attack_and_step_us"] = per_call_us(lambda: attack_and_step(agent, obs, state, start, 0.15, mask), 2000)
+        results["attack_and_step_plus_actor_mean_us"] = per_call_us(lambda: agent.actor_mean(attack_and_step(agent, obs, state, start, 0.15, mask)[3]), 2000)
+        kernel = RolloutKernel(load_rollout_kernel(), agent, NUM_ENVS, 0.15, "raw")  # the same, in one C call
+        kernel.prepare()
+        results["rollout_kernel_c_us"] = per_call_us(lambda: kernel.step(obs, state, start, mask), 2000)
 
     seq_obs, seq_starts, seq_actions = torch.randn(32, 16, 17), torch.zeros(32, 16), torch.randn(32, 16, 6)
     optimizer = torch.optim.Adam(agent.parameters(), lr=1e-5, eps=1e-5, fused=True)

@@ -4,7 +4,7 @@ import numpy as np
 import pytest
 import torch
 
-from trident_ppo_lstm import Agent, evaluate_sequences, focal_loss, load_agent, sample_action, save_checkpoint, Args
+from trident_ppo_lstm import Agent, evaluate_sequences, focal_loss, load_agent, save_checkpoint, Args
 
 OBS_DIM, ACT_DIM, HIDDEN, T, B = 17, 6, 32, 16, 6
 
@@ -164,7 +164,7 @@ def test_rollout_sampling_is_the_policy_distributions_draw():
         torch.manual_seed(3)
         expected = agent.action_dist(features).sample()
         torch.manual_seed(3)
-        fast = sample_action(agent, features, agent.actor_logstd.exp().expand(8, ACT_DIM))
+        fast = torch.normal(agent.actor_mean(features), agent.actor_logstd.exp().expand(8, ACT_DIM))  # as the rollout draws
     assert torch.equal(fast, expected)
 
 

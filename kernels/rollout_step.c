@@ -1,0 +1,152 @@
+/* TRIDENT's rollout step in one call: Alg. 1 l.6-10 (FGSM on -V in raw space, then the LSTM step on what
+ * the agent sees) and the actor's mean, for a batch of envs. It is attack_and_step() of
+ * trident_ppo_lstm.py followed by agent.actor_mean(), written as plain loops so that a step costs one
+ * call instead of ~90 small torch ops; tests/test_kernel.py checks it equal to the PyTorch version.
+ * float32, row-major. Weights named *_t are transposed, (in, out). Compiled by trident_ppo_lstm.py with
+ * gcc -O3 -march=native -ffast-math (vectorized expf/tanhf). */
+#include <math.h>
+#include <string.h>
+
+static inline float sigmoidf(float x) { return 1.0f / (1.0f + expf(-x)); }
+
+typedef float v16 __attribute__((vector_size(64)));  /* 16 floats: one AVX-512 register, two AVX2 ones */
+static inline v16 load16(const float *p) { v16 v; memcpy(&v, p, sizeof v); return v; }
+
+/* y (rows, n) = bias + x (rows, k) @ w (k, n); bias may be NULL (zero). When n is a multiple of 32, w comes
+ * packed in panels of 32 columns (trident_ppo_lstm.pack_panels: panel p holds columns 32p..32p+31 of
+ * every row, contiguous), so each panel streams from memory in order while 4 rows x 32 columns
+ * accumulate in registers. Otherwise w is plain row-major. */
+static void linear_t(int rows, int k, int n, const float *restrict x, const float *restrict w,
+                     const float *restrict bias, float *restrict y) {
+    if (n % 32 != 0) {
+        for (int r = 0; r < rows; r++) {
+            float *restrict yr = y + (size_t)r * n;
+            for (int i = 0; i < n; i++) yr[i] = bias ? bias[i] : 0.0f;
+            for (int j = 0; j < k; j++) {
+                const float xv = x[(size_t)r * k + j];
+                for (int i = 0; i < n; i++) yr[i] += xv * w[(size_t)j * n + i];
+            }
+        }
+        return;
+    }
+    for (int c0 = 0; c0 < n; c0 += 32) {
+        const float *restrict panel = w + (size_t)c0 * k;  /* (k, 32) */
+        const v16 b0 = bias ? load16(bias + c0) : (v16){0}, b1 = bias ? load16(bias + c0 + 16) : (v16){0};
+        int r0 = 0;
+        for (; r0 + 4 <= rows; r0 += 4) {
+            v16 acc[4][2];
+            for (int r = 0; r < 4; r++) { acc[r][0] = b0; acc[r][1] = b1; }
+            for (int j = 0; j < k; j++) {
+                const v16 w0 = load16(panel + (size_t)j * 32), w1 = load16(panel + (size_t)j * 32 + 16);
+                for (int r = 0; r < 4; r++) {
+                    const float xv = x[(size_t)(r0 + r) * k + j];
+                    acc[r][0] += xv * w0;
+                    acc[r][1] += xv * w1;
+                }
+            }
+            for (int r = 0; r < 4; r++) memcpy(y + (size_t)(r0 + r) * n + c0, acc[r], sizeof acc[r]);
+        }
+        for (; r0 < rows; r0++) {  /* rows left over */
+            v16 acc0 = b0, acc1 = b1;
+            for (int j = 0; j < k; j++) {
+                const float xv = x[(size_t)r0 * k + j];
+                acc0 += xv * load16(panel + (size_t)j * 32);
+                acc1 += xv * load16(panel + (size_t)j * 32 + 16);
+            }
+            memcpy(y + (size_t)r0 * n + c0, &acc0, sizeof acc0);
+            memcpy(y + (size_t)r0 * n + c0 + 16, &acc1, sizeof acc1);
+        }
+    }
+}
+
+/* The LSTM cell on `rows` rows: gates (rows, 4H, order i f g o) = hh + x @ w_ih_t, activated in place in
+ * act; c = f c_prev + i g, tanh_c = tanh(c), h = o tanh_c. */
+static void cell(int rows, int d, int h, const float *x, const float *hh, const float *w_ih_t, const float *c_prev,
+                 float *act, float *c, float *tanh_c, float *h_out) {
+    linear_t(rows, d, 4 * h, x, w_ih_t, NULL, act);
+    for (int r = 0; r < rows; r++) {
+        float *a = act + (size_t)r * 4 * h;
+        const float *hr = hh + (size_t)r * 4 * h;
+        for (int j = 0; j < 4 * h; j++) a[j] += hr[j];
+        for (int j = 0; j < 2 * h; j++) a[j] = sigmoidf(a[j]);
+        for (int j = 2 * h; j < 3 * h; j++) a[j] = tanhf(a[j]);
+        for (int j = 3 * h; j < 4 * h; j++) a[j] = sigmoidf(a[j]);
+        for (int j = 0; j < h; j++) {
+            const size_t q = (size_t)r * h + j;
+            c[q] = a[h + j] * c_prev[q] + a[j] * a[2 * h + j];
+            tanh_c[q] = tanhf(c[q]);
+            h_out[q] = a[3 * h + j] * tanh_c[q];
+        }
+    }
+}
+
+void rollout_step(int num_envs, int d, int h, int a,
+                  const float *obs_raw, const float *h_in, const float *c_in, const float *episode_start,
+                  const unsigned char *attack_mask, float eps, int normalized_space, float clip,
+                  const float *obs_mean, const float *obs_var,
+                  const float *w_ih, const float *w_ih_t, const float *w_hh_t, const float *lstm_bias,
+                  const float *critic1_w, const float *critic1_w_t, const float *critic1_b, const float *critic2_w,
+                  const float *actor1_w_t, const float *actor1_b, const float *actor2_w_t, const float *actor2_b,
+                  float *obs_seen, float *obs_norm, float *clean_norm, float *h_out, float *c_out,
+                  float *action_mean, float *work) {
+    const size_t B = num_envs, H = h, D = d;
+    float *hh = work, *act = hh + B * 4 * H, *hh_att = act + B * 4 * H;  /* work: B * (20 H + 2 D) floats */
+    float *h_prev = hh_att + B * 4 * H, *c_prev = h_prev + B * H, *cp_att = c_prev + B * H, *c_tmp = cp_att + B * H;
+    float *tanh_c = c_tmp + B * H, *h_clean = tanh_c + B * H, *a1 = h_clean + B * H, *dv_dh = a1 + B * H;
+    float *x_att = dv_dh + B * H, *dv_ds = x_att + B * D;
+    int att[num_envs], n_att = 0;
+
+    for (size_t e = 0; e < B; e++) {  /* the state is zeroed at an episode start (l.13) */
+        const float keep = 1.0f - episode_start[e];
+        for (size_t j = 0; j < H; j++) { h_prev[e * H + j] = h_in[e * H + j] * keep; c_prev[e * H + j] = c_in[e * H + j] * keep; }
+        for (size_t k = 0; k < D; k++) {
+            const float z = (obs_raw[e * D + k] - obs_mean[k]) / sqrtf(obs_var[k] + 1e-8f);
+            clean_norm[e * D + k] = obs_norm[e * D + k] = fminf(fmaxf(z, -clip), clip);
+            obs_seen[e * D + k] = obs_raw[e * D + k];
+        }
+        if (eps > 0.0f && attack_mask[e]) att[n_att++] = (int)e;
+    }
+    linear_t(num_envs, h, 4 * h, h_prev, w_hh_t, lstm_bias, hh);  /* W_hh h_{t-1} + b_hh + b_ih, shared below */
+
+    if (n_att > 0) {  /* l.7-8: dV/ds through the critic, the cell and the clamp, for the attacked envs */
+        for (int r = 0; r < n_att; r++) {
+            memcpy(x_att + r * D, clean_norm + att[r] * D, sizeof(float) * D);
+            memcpy(hh_att + r * 4 * H, hh + att[r] * 4 * H, sizeof(float) * 4 * H);
+            memcpy(cp_att + r * H, c_prev + att[r] * H, sizeof(float) * H);
+        }
+        cell(n_att, d, h, x_att, hh_att, w_ih_t, cp_att, act, c_tmp, tanh_c, h_clean);
+        linear_t(n_att, h, h, h_clean, critic1_w_t, critic1_b, a1);
+        for (size_t q = 0; q < n_att * H; q++) { const float t = tanhf(a1[q]); a1[q] = (1.0f - t * t) * critic2_w[q % H]; }
+        linear_t(n_att, h, h, a1, critic1_w, NULL, dv_dh);  /* dV/dh = ((1 - a1^2) w2) W1 */
+        for (int r = 0; r < n_att; r++) {
+            float *g4 = act + r * 4 * H;  /* overwritten with dV/d(gate pre-activations) */
+            for (size_t j = 0; j < H; j++) {
+                const size_t q = r * H + j;
+                const float i = g4[j], f = g4[H + j], g = g4[2 * H + j], o = g4[3 * H + j];
+                const float dv_dc = dv_dh[q] * o * (1.0f - tanh_c[q] * tanh_c[q]);
+                g4[j] = dv_dc * g * i * (1.0f - i);
+                g4[H + j] = dv_dc * cp_att[q] * f * (1.0f - f);
+                g4[2 * H + j] = dv_dc * i * (1.0f - g * g);
+                g4[3 * H + j] = dv_dh[q] * tanh_c[q] * o * (1.0f - o);
+            }
+        }
+        linear_t(n_att, 4 * h, d, act, w_ih, NULL, dv_ds);  /* dV/ds = dV/dgates W_ih, times 1/sqrt(Var) > 0 */
+        for (int r = 0; r < n_att; r++) {
+            const size_t e = att[r];
+            for (size_t k = 0; k < D; k++) {
+                const float std = sqrtf(obs_var[k] + 1e-8f), z = (obs_raw[e * D + k] - obs_mean[k]) / std;
+                const float grad = (z >= -clip && z <= clip) ? dv_ds[r * D + k] : 0.0f;  /* the clamp passes gradient only inside */
+                float delta = -eps * (float)((grad > 0.0f) - (grad < 0.0f));  /* l.8: sign of the gradient of -V */
+                if (normalized_space) delta *= std;
+                obs_seen[e * D + k] = obs_raw[e * D + k] + delta;
+                obs_norm[e * D + k] = fminf(fmaxf((obs_seen[e * D + k] - obs_mean[k]) / std, -clip), clip);
+            }
+        }
+    }
+    /* l.10: the step on what the agent sees, then the actor's mean tanh(W2 tanh(W1 h + b1) + b2) */
+    cell(num_envs, d, h, obs_norm, hh, w_ih_t, c_prev, act, c_out, tanh_c, h_out);
+    linear_t(num_envs, h, h, h_out, actor1_w_t, actor1_b, a1);
+    for (size_t q = 0; q < B * H; q++) a1[q] = tanhf(a1[q]);
+    linear_t(num_envs, h, a, a1, actor2_w_t, actor2_b, action_mean);
+    for (size_t q = 0; q < B * (size_t)a; q++) action_mean[q] = tanhf(action_mean[q]);
+}
