@@ -366,6 +366,7 @@ def attack_and_step(agent, obs_raw, lstm_state, episode_start, eps, attack_mask,
     return obs_seen, obs_norm, clean_norm, h, (h.unsqueeze(0), c.unsqueeze(0))
 
 
+# --- the rollout step in C: the same arithmetic as attack_and_step + actor_mean, one call per step (README) ---
 KERNEL_SOURCE = os.path.join(os.path.dirname(os.path.abspath(__file__)), "kernels", "rollout_step.c")
 
 
@@ -374,7 +375,6 @@ def load_rollout_kernel():
     Returns the C function, or raises OSError / subprocess.CalledProcessError when it cannot be built."""
     import ctypes
     import hashlib
-    import subprocess
     import tempfile
 
     with open(KERNEL_SOURCE, "rb") as f:
@@ -426,8 +426,11 @@ class RolloutKernel:
     def step(self, obs_raw, lstm_state, episode_start, attack_mask):
         """Same inputs as attack_and_step. Returns obs_seen_raw, obs_norm, clean_norm, Phi_t, (h, c), actor mean."""
         agent, (num_envs, obs_dim) = self.agent, obs_raw.shape
-        obs_raw, h_in, c_in = obs_raw.contiguous(), lstm_state[0].contiguous(), lstm_state[1].contiguous()
-        episode_start, attack_mask = episode_start.contiguous(), attack_mask.contiguous()
+        if num_envs > self.num_envs:  # the work buffer is sized for num_envs rows
+            raise ValueError(f"RolloutKernel was built for {self.num_envs} envs, got {num_envs}")
+        # the C side reads raw float32 / bool memory: no-ops for what the rollout passes
+        obs_raw, h_in, c_in = (x.to(torch.float32).contiguous() for x in (obs_raw, lstm_state[0], lstm_state[1]))
+        episode_start, attack_mask = episode_start.to(torch.float32).contiguous(), attack_mask.to(torch.bool).contiguous()
         seen, norm, clean = (torch.empty(num_envs, obs_dim) for _ in range(3))
         h, c, mean = torch.empty(1, num_envs, agent.hidden), torch.empty(1, num_envs, agent.hidden), torch.empty(num_envs, agent.act_dim)
         self.kernel(num_envs, obs_dim, agent.hidden, agent.act_dim, obs_raw.data_ptr(), h_in.data_ptr(), c_in.data_ptr(),
