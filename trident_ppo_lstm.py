@@ -550,7 +550,7 @@ if __name__ == "__main__":
     action_low, action_high = (torch.as_tensor(b, dtype=torch.float32) for b in (envs.single_action_space.low, envs.single_action_space.high))
 
     agent = Agent(obs_dim, act_dim, args.hidden, args.log_std_init)  # Alg. 1 l.1
-    rollout_kernel = c_kernel and RolloutKernel(c_kernel, agent, args.num_envs, args.eps, args.attack_space)
+    rollout_kernel = RolloutKernel(c_kernel, agent, args.num_envs, args.eps, args.attack_space) if c_kernel else None
     optimizer = torch.optim.Adam(agent.parameters(), lr=args.learning_rate, eps=1e-5, fused=True)  # fused: one kernel, not one per tensor
 
     # ALGO Logic: storage setup. Convention: starts[t] = 1 when obs[t] is the first observation of an
@@ -596,7 +596,7 @@ if __name__ == "__main__":
         first_prev_features = prev_features
         with torch.no_grad():  # the weights are fixed during the rollout
             action_std = agent.actor_logstd.exp().expand(args.num_envs, act_dim)
-        if rollout_kernel:
+        if rollout_kernel is not None:
             rollout_kernel.prepare()
         timer.lap("logging")
 
@@ -610,7 +610,7 @@ if __name__ == "__main__":
             timer.lap("forward")
             # l.7-10: FGSM on -V in raw space, then the LSTM step on what the agent sees (fast path of
             # fgsm_attack + normalize + step_lstm), and the actor's mean
-            if rollout_kernel:  # the same in one C call
+            if rollout_kernel is not None:  # the same in one C call
                 _, obs_norm, clean_norm, features, lstm_state, action_mean = rollout_kernel.step(next_obs, lstm_state, next_start, attack_mask)
             else:
                 _, obs_norm, clean_norm, features, lstm_state = attack_and_step(
