@@ -421,6 +421,8 @@ class RolloutKernel:
         self.weights = [pack_panels(w.detach()) for w in (  # the order of the C signature; (in, out) for the matmuls
             lstm.weight_ih_l0, lstm.weight_ih_l0.t(), lstm.weight_hh_l0.t(), lstm.bias_ih_l0 + lstm.bias_hh_l0,
             critic1.weight, critic1.weight.t(), critic1.bias, critic2.weight, actor1.weight.t(), actor1.bias, actor2.weight.t(), actor2.bias)]
+        # the statistics change in place every step, the weights not at all until the next prepare(): their addresses hold
+        self.fixed_ptrs = [agent.obs_mean.data_ptr(), agent.obs_var.data_ptr(), *(w.data_ptr() for w in self.weights)]
 
     @torch.no_grad()
     def step(self, obs_raw, lstm_state, episode_start, attack_mask):
@@ -435,7 +437,7 @@ class RolloutKernel:
         h, c, mean = torch.empty(1, num_envs, agent.hidden), torch.empty(1, num_envs, agent.hidden), torch.empty(num_envs, agent.act_dim)
         self.kernel(num_envs, obs_dim, agent.hidden, agent.act_dim, obs_raw.data_ptr(), h_in.data_ptr(), c_in.data_ptr(),
                     episode_start.data_ptr(), attack_mask.data_ptr(), self.eps, self.normalized, agent.clip_obs,
-                    agent.obs_mean.data_ptr(), agent.obs_var.data_ptr(), *(w.data_ptr() for w in self.weights),
+                    *self.fixed_ptrs,
                     seen.data_ptr(), norm.data_ptr(), clean.data_ptr(), h.data_ptr(), c.data_ptr(), mean.data_ptr(), self.work.data_ptr())
         return seen, norm, clean, h[0], (h, c), mean
 

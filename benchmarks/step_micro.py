@@ -10,6 +10,7 @@ per-env Python wrappers, with the batched vector wrappers TRIDENT uses, bare, an
 import argparse
 import json
 import os
+import subprocess
 import sys
 import time
 
@@ -62,9 +63,13 @@ def main():
         results["fgsm_autograd_plus_lstm_step_us"] = per_call_us(autograd_step, 2000)
         results["attack_and_step_us"] = per_call_us(lambda: attack_and_step(agent, obs, state, start, 0.15, mask), 2000)
         results["attack_and_step_plus_actor_mean_us"] = per_call_us(lambda: agent.actor_mean(attack_and_step(agent, obs, state, start, 0.15, mask)[3]), 2000)
-        kernel = RolloutKernel(load_rollout_kernel(), agent, NUM_ENVS, 0.15, "raw")  # the same, in one C call
-        kernel.prepare()
-        results["rollout_kernel_c_us"] = per_call_us(lambda: kernel.step(obs, state, start, mask), 2000)
+        try:
+            kernel = RolloutKernel(load_rollout_kernel(), agent, NUM_ENVS, 0.15, "raw")  # the same, in one C call
+        except (OSError, subprocess.CalledProcessError) as e:
+            print(f"step_micro.py: the C rollout kernel cannot be built ({type(e).__name__}); its timing is left out", file=sys.stderr)
+        else:
+            kernel.prepare()
+            results["rollout_kernel_c_us"] = per_call_us(lambda: kernel.step(obs, state, start, mask), 2000)
 
     seq_obs, seq_starts, seq_actions = torch.randn(32, 16, 17), torch.zeros(32, 16), torch.randn(32, 16, 6)
     optimizer = torch.optim.Adam(agent.parameters(), lr=1e-5, eps=1e-5, fused=True)
