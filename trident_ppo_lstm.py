@@ -394,7 +394,7 @@ def load_rollout_kernel():
             os.replace(f"{tmp}/k.so", library)  # atomic: a concurrent run sees no half-written library
     kernel = ctypes.CDLL(library).rollout_step
     kernel.restype = None
-    kernel.argtypes = [ctypes.c_int] * 4 + [ctypes.c_void_p] * 5 + [ctypes.c_float, ctypes.c_int, ctypes.c_float] + [ctypes.c_void_p] * 21
+    kernel.argtypes = [ctypes.c_int] * 4 + [ctypes.c_void_p] * 6 + [ctypes.c_float, ctypes.c_int, ctypes.c_float] + [ctypes.c_void_p] * 25
     return kernel
 
 
@@ -407,8 +407,9 @@ def pack_panels(w):
 
 
 class RolloutKernel:
-    """attack_and_step followed by agent.actor_mean, in one call of the C kernel. Equal to them to float
-    tolerance (tests/test_kernel.py). prepare() takes the weights once per rollout (they are fixed there)."""
+    """The rollout's PyTorch step (agent.update_obs_rms, attack_and_step, agent.actor_mean, torch.normal) in
+    one call of the C kernel. Equal to it to float tolerance (tests/test_kernel.py). prepare() takes the
+    weights once per rollout (they are fixed there)."""
 
     def __init__(self, kernel, agent, num_envs, eps, attack_space):
         self.kernel, self.agent, self.num_envs, self.eps, self.normalized = kernel, agent, num_envs, float(eps), int(attack_space == "normalized")
@@ -420,26 +421,36 @@ class RolloutKernel:
         critic1, critic2, actor1, actor2 = agent.critic[0], agent.critic[2], agent.actor_mean[0], agent.actor_mean[2]
         self.weights = [pack_panels(w.detach()) for w in (  # the order of the C signature; (in, out) for the matmuls
             lstm.weight_ih_l0, lstm.weight_ih_l0.t(), lstm.weight_hh_l0.t(), lstm.bias_ih_l0 + lstm.bias_hh_l0,
-            critic1.weight, critic1.weight.t(), critic1.bias, critic2.weight, actor1.weight.t(), actor1.bias, actor2.weight.t(), actor2.bias)]
+            critic1.weight, critic1.weight.t(), critic1.bias, critic2.weight, actor1.weight.t(), actor1.bias, actor2.weight.t(), actor2.bias,
+            agent.actor_logstd.exp())]
         # the statistics change in place every step, the weights not at all until the next prepare(): their addresses hold
-        self.fixed_ptrs = [agent.obs_mean.data_ptr(), agent.obs_var.data_ptr(), *(w.data_ptr() for w in self.weights)]
+        self.fixed_ptrs = [agent.obs_mean.data_ptr(), agent.obs_var.data_ptr(), agent.obs_count.data_ptr(), *(w.data_ptr() for w in self.weights)]
 
     @torch.no_grad()
-    def step(self, obs_raw, lstm_state, episode_start, attack_mask):
-        """Same inputs as attack_and_step. Returns obs_seen_raw, obs_norm, clean_norm, Phi_t, (h, c), actor mean."""
+    def step(self, obs_raw, lstm_state, episode_start, attack_mask, noise, out=None):
+        """Merges obs_raw (clean) into the agent's running statistics, then attack_and_step and the actor's mean
+        on the same inputs, and draws the action mean + std * noise (noise = torch.randn(num_envs, act_dim): the
+        draw of torch.normal(mean, std)). obs_norm, clean_norm, Phi_t and the action are written into out (four
+        (num_envs, ...) float32 contiguous tensors: the rollout's storage at this step) or new tensors.
+        Returns obs_seen_raw, obs_norm, clean_norm, Phi_t, (h, c), actor mean, action."""
         agent, (num_envs, obs_dim) = self.agent, obs_raw.shape
         if num_envs > self.num_envs:  # the work buffer is sized for num_envs rows
             raise ValueError(f"RolloutKernel was built for {self.num_envs} envs, got {num_envs}")
         # the C side reads raw float32 / bool memory: no-ops for what the rollout passes
-        obs_raw, h_in, c_in = (x.to(torch.float32).contiguous() for x in (obs_raw, lstm_state[0], lstm_state[1]))
+        obs_raw, h_in, c_in, noise = (x.to(torch.float32).contiguous() for x in (obs_raw, lstm_state[0], lstm_state[1], noise))
         episode_start, attack_mask = episode_start.to(torch.float32).contiguous(), attack_mask.to(torch.bool).contiguous()
-        seen, norm, clean = (torch.empty(num_envs, obs_dim) for _ in range(3))
-        h, c, mean = torch.empty(1, num_envs, agent.hidden), torch.empty(1, num_envs, agent.hidden), torch.empty(num_envs, agent.act_dim)
+        if out is None:
+            out = (torch.empty(num_envs, obs_dim), torch.empty(num_envs, obs_dim), torch.empty(num_envs, agent.hidden), torch.empty(num_envs, agent.act_dim))
+        norm, clean, features, action = out
+        for t, width in zip(out, (obs_dim, obs_dim, agent.hidden, agent.act_dim)):  # the C side writes num_envs * width floats
+            if t.dtype != torch.float32 or not t.is_contiguous() or t.numel() != num_envs * width:
+                raise ValueError(f"RolloutKernel.step: out needs float32 contiguous tensors of {num_envs} x {width}, got {t.dtype} {tuple(t.shape)}")
+        seen, h, c, mean = torch.empty(num_envs, obs_dim), torch.empty(1, num_envs, agent.hidden), torch.empty(1, num_envs, agent.hidden), torch.empty(num_envs, agent.act_dim)
         self.kernel(num_envs, obs_dim, agent.hidden, agent.act_dim, obs_raw.data_ptr(), h_in.data_ptr(), c_in.data_ptr(),
-                    episode_start.data_ptr(), attack_mask.data_ptr(), self.eps, self.normalized, agent.clip_obs,
-                    *self.fixed_ptrs,
-                    seen.data_ptr(), norm.data_ptr(), clean.data_ptr(), h.data_ptr(), c.data_ptr(), mean.data_ptr(), self.work.data_ptr())
-        return seen, norm, clean, h[0], (h, c), mean
+                    episode_start.data_ptr(), attack_mask.data_ptr(), noise.data_ptr(), self.eps, self.normalized, agent.clip_obs,
+                    *self.fixed_ptrs, seen.data_ptr(), norm.data_ptr(), clean.data_ptr(), h.data_ptr(), c.data_ptr(),
+                    features.data_ptr(), mean.data_ptr(), action.data_ptr(), self.work.data_ptr())
+        return seen, norm, clean, features, (h, c), mean, action
 
 
 def compute_gae(rewards, values, starts, next_value, next_start, gamma, gae_lambda):
@@ -607,31 +618,27 @@ if __name__ == "__main__":
             global_step += args.num_envs
             if step % args.seq_len == 0:
                 chunk_h[step // args.seq_len], chunk_c[step // args.seq_len] = lstm_state[0][0], lstm_state[1][0]
-            agent.update_obs_rms(next_obs)  # statistics of clean observations only
             attack_mask = torch.from_numpy(attack_rng.random(args.num_envs) < args.p_attack)  # Alg. 1 l.6
             timer.lap("forward")
-            # l.7-10: FGSM on -V in raw space, then the LSTM step on what the agent sees (fast path of
-            # fgsm_attack + normalize + step_lstm), and the actor's mean
-            if rollout_kernel is not None:  # the same in one C call
-                _, obs_norm, clean_norm, features, lstm_state, action_mean = rollout_kernel.step(next_obs, lstm_state, next_start, attack_mask)
+            # l.7-10, 12: FGSM on -V in raw space, then the LSTM step on what the agent sees (fast path of
+            # fgsm_attack + normalize + step_lstm), the actor's mean and a_t ~ pi_theta_old(Phi_t), into the storage
+            if rollout_kernel is not None:  # the same in one C call, the running statistics' update included
+                lstm_state = rollout_kernel.step(next_obs, lstm_state, next_start, attack_mask, torch.randn(args.num_envs, act_dim),
+                                                 out=(obs[step], clean_obs[step], rollout_features[step], actions[step]))[4]
             else:
-                _, obs_norm, clean_norm, features, lstm_state = attack_and_step(
+                agent.update_obs_rms(next_obs)  # statistics of clean observations only
+                _, obs[step], clean_obs[step], rollout_features[step], lstm_state = attack_and_step(
                     agent, next_obs, lstm_state, next_start, args.eps, attack_mask, args.attack_space
                 )
                 with torch.no_grad():
-                    action_mean = agent.actor_mean(features)
-            timer.lap("fgsm")  # the attack, the LSTM step and the actor's mean, fused
-            action = torch.normal(action_mean, action_std)  # a_t ~ pi_theta_old(Phi_t): the draw of Normal(mean, std).sample()
-            obs[step] = obs_norm
-            clean_obs[step] = clean_norm
-            actions[step] = action
+                    actions[step] = torch.normal(agent.actor_mean(rollout_features[step]), action_std)  # Normal(mean, std).sample()
+            timer.lap("fgsm")  # the statistics, the attack, the LSTM step, the actor's mean and the draw, fused
             starts[step] = next_start
-            attack_labels[step] = attack_mask.float()
-            rollout_features[step] = features
+            attack_labels[step] = attack_mask
             timer.lap("forward")
 
             # TRY NOT TO MODIFY: execute the game and log data (l.11)
-            next_obs_np, reward, terminations, truncations, infos = envs.step(torch.clamp(action, action_low, action_high).numpy())
+            next_obs_np, reward, terminations, truncations, infos = envs.step(torch.clamp(actions[step], action_low, action_high).numpy())
             reward = torch.as_tensor(reward, dtype=torch.float32)
             if truncations.any():  # bootstrap a time-limit cut with V(final_obs) under the episode's own state
                 idx = np.nonzero(truncations & ~terminations)[0]
@@ -652,7 +659,7 @@ if __name__ == "__main__":
                     if writer:
                         writer.add_scalar("charts/episodic_return", r, global_step)
                         writer.add_scalar("charts/episodic_length", l, global_step)
-        prev_features = features
+        prev_features = rollout_features[-1].clone()  # the storage is overwritten by the next rollout
         timer.lap("env")
 
         # ---- Detection during the rollout (logged, never acted on): Phi_{t-1} with full history ----

@@ -3,7 +3,8 @@
     python benchmarks/step_micro.py [--threads 2] [--json results/step_micro.json]
 
 Times, on 8 HalfCheetah-v5 envs: the autograd FGSM reference against the written-out fast path (and a
-plain nn.LSTM step) and against the C rollout kernel (fast path + actor mean in one call), one update minibatch (16 sequences x 32 steps), its LSTM forward and backward
+plain nn.LSTM step) and against the C rollout kernel (statistics, fast path, actor mean and the draw in one call, beside the same
+in PyTorch), one update minibatch (16 sequences x 32 steps), its LSTM forward and backward
 alone and one head-sized matmul (512 x 256 x 256), and one vector-env step with
 per-env Python wrappers, with the batched vector wrappers TRIDENT uses, bare, and asynchronous.
 """
@@ -63,13 +64,20 @@ def main():
         results["fgsm_autograd_plus_lstm_step_us"] = per_call_us(autograd_step, 2000)
         results["attack_and_step_us"] = per_call_us(lambda: attack_and_step(agent, obs, state, start, 0.15, mask), 2000)
         results["attack_and_step_plus_actor_mean_us"] = per_call_us(lambda: agent.actor_mean(attack_and_step(agent, obs, state, start, 0.15, mask)[3]), 2000)
+        std = agent.actor_logstd.exp().expand(NUM_ENVS, 6)
+
+        def pytorch_rollout_step():  # what the C kernel replaces: statistics, fast path, actor mean, the draw
+            agent.update_obs_rms(obs)
+            return torch.normal(agent.actor_mean(attack_and_step(agent, obs, state, start, 0.15, mask)[3]), std)
+
+        results["pytorch_rollout_step_us"] = per_call_us(pytorch_rollout_step, 2000)
         try:
             kernel = RolloutKernel(load_rollout_kernel(), agent, NUM_ENVS, 0.15, "raw")  # the same, in one C call
         except (OSError, subprocess.CalledProcessError) as e:
             print(f"step_micro.py: the C rollout kernel cannot be built ({type(e).__name__}); its timing is left out", file=sys.stderr)
         else:
             kernel.prepare()
-            results["rollout_kernel_c_us"] = per_call_us(lambda: kernel.step(obs, state, start, mask), 2000)
+            results["rollout_kernel_c_us"] = per_call_us(lambda: kernel.step(obs, state, start, mask, torch.randn(NUM_ENVS, 6)), 2000)
 
     seq_obs, seq_starts, seq_actions = torch.randn(32, 16, 17), torch.zeros(32, 16), torch.randn(32, 16, 6)
     optimizer = torch.optim.Adam(agent.parameters(), lr=1e-5, eps=1e-5, fused=True)

@@ -1,3 +1,4 @@
+import copy
 import shutil
 
 import pytest
@@ -19,25 +20,62 @@ def make_agent(hidden):
     return agent
 
 
+def reference_step(agent, obs, state, start, mask, attack_space, seed):
+    """The PyTorch rollout step the kernel replaces: statistics, attack_and_step, actor mean, torch.normal."""
+    agent.update_obs_rms(obs)
+    seen, obs_norm, clean_norm, features, (h, c) = attack_and_step(agent, obs, state, start, EPS, mask, attack_space)  # h, c: (1, B, d_h)
+    with torch.no_grad():
+        mean = agent.actor_mean(features)
+        torch.manual_seed(seed)
+        action = torch.normal(mean, agent.actor_logstd.exp().expand_as(mean))
+    return seen, obs_norm, clean_norm, features, h[0], c[0], mean, action
+
+
 @pytest.mark.parametrize("attack_space", ["raw", "normalized"])
 @pytest.mark.parametrize("hidden", [32, 256])
-def test_c_rollout_kernel_equals_the_pytorch_step_and_actor_mean(attack_space, hidden):
-    agent = make_agent(hidden)
-    kernel = RolloutKernel(load_rollout_kernel(), agent, NUM_ENVS, EPS, attack_space)
-    kernel.prepare()
+def test_c_rollout_kernel_equals_the_pytorch_step_actor_mean_and_draw(attack_space, hidden):
     obs = torch.randn(NUM_ENVS, OBS_DIM) * 3
     obs[0, 0] = 1e3  # beyond the normalization clip: no gradient flows there, so no perturbation
     state = (torch.randn(1, NUM_ENVS, hidden), torch.randn(1, NUM_ENVS, hidden))
     start = torch.tensor([0, 1, 0, 0, 0, 1, 0, 0], dtype=torch.float32)
     for mask in (torch.tensor([True, True, False, True, False, False, True, True]), torch.zeros(NUM_ENVS, dtype=torch.bool)):
-        seen, obs_norm, clean_norm, features, (h, c) = attack_and_step(agent, obs, state, start, EPS, mask, attack_space)
-        with torch.no_grad():
-            mean = agent.actor_mean(features)
-        c_seen, c_norm, c_clean, c_features, (c_h, c_c), c_mean = kernel.step(obs, state, start, mask)
+        agent = make_agent(hidden)
+        reference_agent = copy.deepcopy(agent)
+        kernel = RolloutKernel(load_rollout_kernel(), agent, NUM_ENVS, EPS, attack_space)
+        kernel.prepare()
+        seen, *expected = reference_step(reference_agent, obs, state, start, mask, attack_space, seed=7)
+        torch.manual_seed(7)
+        c_seen, c_norm, c_clean, c_features, (c_h, c_c), c_mean, c_action = kernel.step(obs, state, start, mask, torch.randn(NUM_ENVS, ACT_DIM))
         torch.testing.assert_close(c_seen, seen)  # the same sign of dV/ds in every attacked dimension
         assert torch.all(c_seen[~mask] == obs[~mask]) and c_seen[0, 0] == obs[0, 0]
-        for fast, ref in ((c_norm, obs_norm), (c_clean, clean_norm), (c_features, features), (c_h, h), (c_c, c), (c_mean, mean)):
+        for fast, ref in zip((c_norm, c_clean, c_features, c_h[0], c_c[0], c_mean, c_action), expected):
             torch.testing.assert_close(fast, ref, rtol=1e-4, atol=1e-5)
+        for name in ("obs_mean", "obs_var", "obs_count"):  # the statistics merged in place, as update_obs_rms
+            torch.testing.assert_close(getattr(agent, name), getattr(reference_agent, name), rtol=1e-5, atol=1e-6)
+
+
+def test_c_rollout_kernel_writes_into_the_storage_it_is_given():
+    agent = make_agent(32)
+    kernel = RolloutKernel(load_rollout_kernel(), agent, NUM_ENVS, EPS, "raw")
+    kernel.prepare()
+    obs, state, start = torch.randn(NUM_ENVS, OBS_DIM), (torch.randn(1, NUM_ENVS, 32), torch.randn(1, NUM_ENVS, 32)), torch.zeros(NUM_ENVS)
+    mask, noise = torch.ones(NUM_ENVS, dtype=torch.bool), torch.randn(NUM_ENVS, ACT_DIM)
+    storage = [torch.zeros(4, NUM_ENVS, width) for width in (OBS_DIM, OBS_DIM, 32, ACT_DIM)]  # (num_steps, num_envs, ...)
+    returned = kernel.step(obs, state, start, mask, noise, out=[x[2] for x in storage])
+    for x, r in zip(storage, (returned[1], returned[2], returned[3], returned[6])):
+        assert torch.equal(x[2], r) and x[2].abs().sum() > 0 and torch.all(x[[0, 1, 3]] == 0)  # that step only
+    assert torch.equal(returned[3], returned[4][0][0])  # Phi_t is the new h
+    with pytest.raises(ValueError, match="float32 contiguous"):
+        kernel.step(obs, state, start, mask, noise, out=[x[:, 0] for x in storage])  # a strided slice: refused
+
+
+def test_randn_draw_is_the_draw_of_torch_normal():
+    """The kernel turns torch.randn's noise into mean + std * noise: the same actions as torch.normal(mean, std)."""
+    mean, std = torch.randn(NUM_ENVS, ACT_DIM), torch.rand(1, ACT_DIM).expand(NUM_ENVS, ACT_DIM) + 0.1
+    torch.manual_seed(3)
+    expected = torch.normal(mean, std)
+    torch.manual_seed(3)
+    torch.testing.assert_close(mean + std * torch.randn(NUM_ENVS, ACT_DIM), expected)
 
 
 def test_c_rollout_kernel_reads_the_running_statistics_and_weights_it_was_prepared_with():
@@ -45,13 +83,13 @@ def test_c_rollout_kernel_reads_the_running_statistics_and_weights_it_was_prepar
     kernel = RolloutKernel(load_rollout_kernel(), agent, NUM_ENVS, EPS, "raw")
     kernel.prepare()
     obs, state, start = torch.randn(NUM_ENVS, OBS_DIM), (torch.zeros(1, NUM_ENVS, 32), torch.zeros(1, NUM_ENVS, 32)), torch.ones(NUM_ENVS)
-    mask = torch.ones(NUM_ENVS, dtype=torch.bool)
-    agent.update_obs_rms(torch.randn(64, OBS_DIM) * 5 - 2)  # statistics move every step: read in place, not copied
-    _, obs_norm, *_ = attack_and_step(agent, obs, state, start, EPS, mask)
-    torch.testing.assert_close(kernel.step(obs, state, start, mask)[1], obs_norm)
+    mask, noise = torch.ones(NUM_ENVS, dtype=torch.bool), torch.zeros(NUM_ENVS, ACT_DIM)
+    agent.update_obs_rms(torch.randn(64, OBS_DIM) * 5 - 2)  # the statistics also move outside the kernel: read in place
+    reference_agent = copy.deepcopy(agent)
+    torch.testing.assert_close(kernel.step(obs, state, start, mask, noise)[1], reference_step(reference_agent, obs, state, start, mask, "raw", 0)[1])
     with torch.no_grad():
         agent.actor_mean[2].bias.add_(1.0)  # an update changes the weights: the kernel sees it after prepare()
+        reference_agent.actor_mean[2].bias.add_(1.0)
     kernel.prepare()
-    with torch.no_grad():
-        expected = agent.actor_mean(attack_and_step(agent, obs, state, start, EPS, mask)[3])
-    torch.testing.assert_close(kernel.step(obs, state, start, mask)[5], expected, rtol=1e-4, atol=1e-5)
+    expected = reference_step(reference_agent, obs, state, start, mask, "raw", 0)[6]
+    torch.testing.assert_close(kernel.step(obs, state, start, mask, noise)[5], expected, rtol=1e-4, atol=1e-5)
