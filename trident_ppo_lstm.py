@@ -90,6 +90,8 @@ class Args:
     """TBPTT sequence length T_seq (must divide num_steps)"""
     rollout_kernel: Literal["auto", "c", "torch"] = "auto"
     """the rollout step (FGSM + LSTM step + actor mean): c = one call of kernels/rollout_step.c, compiled with gcc and tested equal to attack_and_step; torch = attack_and_step in PyTorch; auto = c where gcc builds it, else torch"""
+    update_kernel: Literal["auto", "c", "torch"] = "auto"
+    """the update's LSTM unroll: c = LSTMSequence, the recurrences in kernels/lstm_sequence.c (an autograd Function tested equal to nn.LSTM); torch = nn.LSTM (oneDNN); auto = c where gcc builds it, else torch"""
     tbptt_init: Literal["stored", "zero"] = "stored"
     """state each TBPTT sequence starts from: stored (the rollout's detached state at that step) or zero (Alg. 1 l.19 read literally; see README)"""
     lambda_d: float = 1.0
@@ -190,6 +192,7 @@ class Agent(nn.Module):
         self.register_buffer("obs_var", torch.ones(obs_dim))
         self.register_buffer("obs_count", torch.tensor(1e-4))
         self.lstm = nn.LSTM(obs_dim, hidden)  # f_theta
+        self.lstm_kernels = None  # set to load_kernels(): the update's unroll runs LSTMSequence (the C recurrences)
         for name, param in self.lstm.named_parameters():
             if "bias" in name:
                 nn.init.constant_(param, 0)
@@ -247,6 +250,14 @@ class Agent(nn.Module):
         tanh_c = c.tanh()
         return o * tanh_c, c, (i, f, g, o, tanh_c)
 
+    def run_lstm(self, obs_norm, state):
+        """self.lstm over a sequence (T, B, obs_dim) from state; returns the output (T, B, d_h). With
+        self.lstm_kernels set, the same through LSTMSequence (equal, tested)."""
+        if self.lstm_kernels is None:
+            return self.lstm(obs_norm, state)[0]
+        lstm = self.lstm
+        return LSTMSequence.apply(self.lstm_kernels, obs_norm, state[0], state[1], lstm.weight_ih_l0, lstm.weight_hh_l0, lstm.bias_ih_l0, lstm.bias_hh_l0)
+
     def unroll_masked_loop(self, obs_norm, starts, lstm_state):
         """Reference TBPTT unroll: a step loop with the state reset where starts[t] = 1.
         obs_norm (T, B, obs_dim), starts (T, B). Returns Phi (T, B, d_h), final state."""
@@ -266,7 +277,7 @@ class Agent(nn.Module):
         keep = (1.0 - starts[0]).view(1, -1, 1)  # a sequence that opens an episode starts from zero
         h0, c0 = init_state[0] * keep, init_state[1] * keep
         if not starts[1:].any():
-            return self.lstm(obs_norm, (h0, c0))[0]
+            return self.run_lstm(obs_norm, (h0, c0))
         # Episode starts inside: cut every sequence there into segments, left-align the S segments in a
         # (T, S) batch (the first segment of each sequence keeps its initial state, the others start at
         # zero) and run them in one call. The LSTM is causal: the padding after a segment's end never
@@ -282,7 +293,7 @@ class Agent(nn.Module):
         opens = (first_t == 0).nonzero().squeeze(1)  # the first segment of each sequence, in order of b
         h_init = h0.new_zeros(1, len(first_t), self.hidden).index_copy(1, opens, h0)
         c_init = c0.new_zeros(1, len(first_t), self.hidden).index_copy(1, opens, c0)
-        out = self.lstm(padded, (h_init, c_init))[0]
+        out = self.run_lstm(padded, (h_init, c_init))
         return out[pos, segment].reshape(B, T, self.hidden).transpose(0, 1)
 
     # --- heads ---------------------------------------------------------------------------------
@@ -366,36 +377,51 @@ def attack_and_step(agent, obs_raw, lstm_state, episode_start, eps, attack_mask,
     return obs_seen, obs_norm, clean_norm, h, (h.unsqueeze(0), c.unsqueeze(0))
 
 
-# --- the rollout step in C: the same arithmetic as attack_and_step + actor_mean, one call per step (README) ---
-KERNEL_SOURCE = os.path.join(os.path.dirname(os.path.abspath(__file__)), "kernels", "rollout_step.c")
+# --- the C kernels: the rollout step (same arithmetic as the PyTorch step, one call per step) and the update's
+# LSTM recurrences (an autograd Function equal to nn.LSTM); both tested equal to PyTorch (README) ---
+KERNEL_DIR = os.path.join(os.path.dirname(os.path.abspath(__file__)), "kernels")
+KERNEL_FILES = ("linear.h", "rollout_step.c", "lstm_sequence.c")
+# -ffast-math for the vectorized expf/tanhf, at compile time only: linked with it, GCC < 13 would set flush-to-zero
+# for the whole process and change every torch op on denormals. -fno-semantic-interposition: -fPIC alone made
+# the LSTM recurrence ~1.7x slower here (GCC 12). -fopenmp: the update's recurrences run on torch's OpenMP threads
+KERNEL_CFLAGS = ("-O3", "-march=native", "-ffast-math", "-fPIC", "-fno-semantic-interposition", "-fopenmp")
 
 
-def load_rollout_kernel():
-    """Compile kernels/rollout_step.c with gcc once (cached by source and CPU) and load it with ctypes.
-    Returns the C function, or raises OSError / subprocess.CalledProcessError when it cannot be built."""
+def load_kernels():
+    """Compile kernels/*.c with gcc once (cached by source and CPU) and load them with ctypes. Returns the
+    library (rollout_step, lstm_sequence_forward, lstm_sequence_backward), or raises OSError /
+    subprocess.CalledProcessError when it cannot be built."""
     import ctypes
     import hashlib
     import tempfile
 
-    with open(KERNEL_SOURCE, "rb") as f:
-        key = hashlib.sha256(f.read())
+    key = hashlib.sha256(" ".join(KERNEL_CFLAGS).encode())
+    for name in KERNEL_FILES:
+        with open(os.path.join(KERNEL_DIR, name), "rb") as f:
+            key.update(f.read())
     if os.path.exists("/proc/cpuinfo"):  # -march=native: a cached build is only good for the CPU it was made on
         with open("/proc/cpuinfo") as f:
             key.update(next((line for line in f if line.startswith("flags")), "").encode())
     cache = os.path.join(os.environ.get("XDG_CACHE_HOME", os.path.expanduser("~/.cache")), "trident")
-    library = os.path.join(cache, f"rollout_step_{key.hexdigest()[:16]}.so")
+    library = os.path.join(cache, f"kernels_{key.hexdigest()[:16]}.so")
     if not os.path.exists(library):
         os.makedirs(cache, exist_ok=True)
         with tempfile.TemporaryDirectory(dir=cache) as tmp:
-            # -ffast-math for the vectorized expf/tanhf, at compile time only: linked with it, GCC < 13 would
-            # set flush-to-zero for the whole process and change every torch op on denormals
-            subprocess.run(["gcc", "-O3", "-march=native", "-ffast-math", "-fPIC", "-c", KERNEL_SOURCE, "-o", f"{tmp}/k.o"], check=True, capture_output=True)
-            subprocess.run(["gcc", "-shared", f"{tmp}/k.o", "-o", f"{tmp}/k.so", "-lm"], check=True, capture_output=True)
+            objects = [f"{tmp}/{name[:-2]}.o" for name in KERNEL_FILES if name.endswith(".c")]
+            for obj in objects:
+                source = os.path.join(KERNEL_DIR, os.path.basename(obj)[:-2] + ".c")
+                subprocess.run(["gcc", *KERNEL_CFLAGS, "-c", source, "-o", obj], check=True, capture_output=True)
+            subprocess.run(["gcc", "-shared", "-fopenmp", *objects, "-o", f"{tmp}/k.so", "-lm"], check=True, capture_output=True)
             os.replace(f"{tmp}/k.so", library)  # atomic: a concurrent run sees no half-written library
-    kernel = ctypes.CDLL(library).rollout_step
-    kernel.restype = None
-    kernel.argtypes = [ctypes.c_int] * 4 + [ctypes.c_void_p] * 6 + [ctypes.c_float, ctypes.c_int, ctypes.c_float] + [ctypes.c_void_p] * 25
-    return kernel
+    kernels = ctypes.CDLL(library)
+    signatures = {
+        "rollout_step": [ctypes.c_int] * 4 + [ctypes.c_void_p] * 6 + [ctypes.c_float, ctypes.c_int, ctypes.c_float] + [ctypes.c_void_p] * 25,
+        "lstm_sequence_forward": [ctypes.c_int] * 3 + [ctypes.c_void_p] * 8,
+        "lstm_sequence_backward": [ctypes.c_int] * 3 + [ctypes.c_void_p] * 10,
+    }
+    for name, argtypes in signatures.items():
+        getattr(kernels, name).restype, getattr(kernels, name).argtypes = None, argtypes
+    return kernels
 
 
 def pack_panels(w):
@@ -411,8 +437,8 @@ class RolloutKernel:
     one call of the C kernel. Equal to it to float tolerance (tests/test_kernel.py). prepare() takes the
     weights once per rollout (they are fixed there)."""
 
-    def __init__(self, kernel, agent, num_envs, eps, attack_space):
-        self.kernel, self.agent, self.num_envs, self.eps, self.normalized = kernel, agent, num_envs, float(eps), int(attack_space == "normalized")
+    def __init__(self, kernels, agent, num_envs, eps, attack_space):
+        self.kernel, self.agent, self.num_envs, self.eps, self.normalized = kernels.rollout_step, agent, num_envs, float(eps), int(attack_space == "normalized")
         self.work = torch.empty(num_envs * (20 * agent.hidden + 2 * agent.obs_dim))
 
     @torch.no_grad()
@@ -451,6 +477,42 @@ class RolloutKernel:
                     *self.fixed_ptrs, seen.data_ptr(), norm.data_ptr(), clean.data_ptr(), h.data_ptr(), c.data_ptr(),
                     features.data_ptr(), mean.data_ptr(), action.data_ptr(), self.work.data_ptr())
         return seen, norm, clean, features, (h, c), mean, action
+
+
+class LSTMSequence(torch.autograd.Function):
+    """nn.LSTM's output over a whole sequence, with the two recurrences (forward, and backward through time) in
+    kernels/lstm_sequence.c and the rest as large matmuls in torch: the input projection before, the weight and
+    input gradients after. Equal to nn.LSTM to float tolerance, output and every gradient (tests/test_kernel.py).
+    x (T, B, D), h0 and c0 (1, B, H); returns the output (T, B, H), not the final state (the update never reads it)."""
+
+    @staticmethod
+    def forward(ctx, kernels, x, h0, c0, w_ih, w_hh, b_ih, b_hh):
+        T, B, D = x.shape
+        H = w_hh.shape[1]
+        x, h0, c0 = x.contiguous(), h0.contiguous(), c0.contiguous()
+        x_proj = torch.addmm(b_ih + b_hh, x.view(T * B, D), w_ih.t())  # (T*B, 4H): x W_ih^T + b for every step at once
+        h, c, tanh_c, gates = torch.empty(T, B, H), torch.empty(T, B, H), torch.empty(T, B, H), torch.empty(T, B, 4 * H)
+        w_hh_t = pack_panels(w_hh.t())
+        kernels.lstm_sequence_forward(T, B, H, x_proj.data_ptr(), h0.data_ptr(), c0.data_ptr(), w_hh_t.data_ptr(),
+                                      h.data_ptr(), c.data_ptr(), tanh_c.data_ptr(), gates.data_ptr())
+        ctx.kernels = kernels
+        ctx.save_for_backward(x, h0, c0, w_ih, w_hh, h, c, tanh_c, gates)
+        return h
+
+    @staticmethod
+    def backward(ctx, dh):
+        x, h0, c0, w_ih, w_hh, h, c, tanh_c, gates = ctx.saved_tensors
+        T, B, D = x.shape
+        H = w_hh.shape[1]
+        dh, w_hh_packed = dh.contiguous(), pack_panels(w_hh)
+        dgates, dh0, dc0, work = torch.empty(T, B, 4 * H), torch.empty(1, B, H), torch.empty(1, B, H), torch.empty(2 * B * H)
+        ctx.kernels.lstm_sequence_backward(T, B, H, dh.data_ptr(), c0.data_ptr(), c.data_ptr(), tanh_c.data_ptr(), gates.data_ptr(),
+                                           w_hh_packed.data_ptr(), dgates.data_ptr(), dh0.data_ptr(), dc0.data_ptr(), work.data_ptr())
+        dgates = dgates.view(T * B, 4 * H)
+        h_prev = torch.cat([h0, h[:-1]]).view(T * B, H)  # h_{t-1} for every step
+        d_bias = dgates.sum(0)
+        dx = dgates.mm(w_ih).view(T, B, D) if ctx.needs_input_grad[1] else None
+        return None, dx, dh0, dc0, dgates.t().mm(x.view(T * B, D)), dgates.t().mm(h_prev), d_bias, d_bias
 
 
 def compute_gae(rewards, values, starts, next_value, next_start, gamma, gae_lambda):
@@ -523,14 +585,15 @@ if __name__ == "__main__":
     args = tyro.cli(Args)
     check_args(args)
     check_env(args.env_id)
-    c_kernel = None  # the rollout step in C, built before anything is written
-    if args.rollout_kernel != "torch":
+    kernels = None  # the C kernels, built before anything is written
+    if args.rollout_kernel != "torch" or args.update_kernel != "torch":
         try:
-            c_kernel = load_rollout_kernel()
+            kernels = load_kernels()
         except (OSError, subprocess.CalledProcessError) as e:
-            if args.rollout_kernel == "c":
-                fail(f"--rollout-kernel c: kernels/rollout_step.c cannot be built or loaded ({type(e).__name__})")
-            print(f"rollout kernel unavailable ({type(e).__name__}); using the PyTorch step (--rollout-kernel torch)", file=sys.stderr)
+            for flag in ("rollout_kernel", "update_kernel"):
+                if getattr(args, flag) == "c":
+                    fail(f"--{flag.replace('_', '-')} c: kernels/*.c cannot be built or loaded ({type(e).__name__})")
+            print(f"C kernels unavailable ({type(e).__name__}); using PyTorch (--rollout-kernel torch --update-kernel torch)", file=sys.stderr)
     args.batch_size = args.num_envs * args.num_steps
     num_sequences = args.batch_size // args.seq_len
     sequences_per_minibatch = num_sequences // args.num_minibatches
@@ -563,7 +626,10 @@ if __name__ == "__main__":
     action_low, action_high = (torch.as_tensor(b, dtype=torch.float32) for b in (envs.single_action_space.low, envs.single_action_space.high))
 
     agent = Agent(obs_dim, act_dim, args.hidden, args.log_std_init)  # Alg. 1 l.1
-    rollout_kernel = RolloutKernel(c_kernel, agent, args.num_envs, args.eps, args.attack_space) if c_kernel else None
+    use_c = {flag: kernels is not None and getattr(args, flag) != "torch" for flag in ("rollout_kernel", "update_kernel")}
+    rollout_kernel = RolloutKernel(kernels, agent, args.num_envs, args.eps, args.attack_space) if use_c["rollout_kernel"] else None
+    if use_c["update_kernel"]:
+        agent.lstm_kernels = kernels  # the update's unroll through LSTMSequence
     optimizer = torch.optim.Adam(agent.parameters(), lr=args.learning_rate, eps=1e-5, fused=True)  # fused: one kernel, not one per tensor
 
     # ALGO Logic: storage setup. Convention: starts[t] = 1 when obs[t] is the first observation of an

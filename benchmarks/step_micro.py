@@ -20,7 +20,7 @@ import numpy as np
 import torch
 
 sys.path.insert(0, os.path.dirname(os.path.dirname(os.path.abspath(__file__))))
-from trident_ppo_lstm import Agent, RolloutKernel, attack_and_step, evaluate_sequences, fgsm_attack, load_rollout_kernel, make_envs  # noqa: E402
+from trident_ppo_lstm import Agent, RolloutKernel, attack_and_step, evaluate_sequences, fgsm_attack, load_kernels, make_envs  # noqa: E402
 
 NUM_ENVS = 8
 
@@ -72,7 +72,7 @@ def main():
 
         results["pytorch_rollout_step_us"] = per_call_us(pytorch_rollout_step, 2000)
         try:
-            kernel = RolloutKernel(load_rollout_kernel(), agent, NUM_ENVS, 0.15, "raw")  # the same, in one C call
+            kernel = RolloutKernel(load_kernels(), agent, NUM_ENVS, 0.15, "raw")  # the same, in one C call
         except (OSError, subprocess.CalledProcessError) as e:
             print(f"step_micro.py: the C rollout kernel cannot be built ({type(e).__name__}); its timing is left out", file=sys.stderr)
         else:

@@ -5,83 +5,18 @@
  * tests/test_kernel.py checks it equal to the PyTorch version.
  * float32, row-major. Weights named *_t are transposed, (in, out). Compiled by trident_ppo_lstm.py with
  * gcc -O3 -march=native -ffast-math (vectorized expf/tanhf). */
-#include <math.h>
-#include <string.h>
+#include "linear.h"
 #ifdef __SSE__
 #include <xmmintrin.h>
 #endif
-
-static inline float sigmoidf(float x) { return 1.0f / (1.0f + expf(-x)); }
-
-typedef float v16 __attribute__((vector_size(64)));  /* 16 floats: one AVX-512 register, two AVX2 ones */
-static inline v16 load16(const float *p) { v16 v; memcpy(&v, p, sizeof v); return v; }
-
-/* y (rows, n) = bias + x (rows, k) @ w (k, n); bias may be NULL (zero). When n is a multiple of 32, w comes
- * packed in panels of 32 columns (trident_ppo_lstm.pack_panels: panel p holds columns 32p..32p+31 of
- * every row, contiguous), so each panel streams from memory in order while 4 rows x 32 columns
- * accumulate in registers. Otherwise w is plain row-major. */
-static void linear_t(int rows, int k, int n, const float *restrict x, const float *restrict w,
-                     const float *restrict bias, float *restrict y) {
-    if (n % 32 != 0) {
-        for (int r = 0; r < rows; r++) {
-            float *restrict yr = y + (size_t)r * n;
-            for (int i = 0; i < n; i++) yr[i] = bias ? bias[i] : 0.0f;
-            for (int j = 0; j < k; j++) {
-                const float xv = x[(size_t)r * k + j];
-                for (int i = 0; i < n; i++) yr[i] += xv * w[(size_t)j * n + i];
-            }
-        }
-        return;
-    }
-    for (int c0 = 0; c0 < n; c0 += 32) {
-        const float *restrict panel = w + (size_t)c0 * k;  /* (k, 32) */
-        const v16 b0 = bias ? load16(bias + c0) : (v16){0}, b1 = bias ? load16(bias + c0 + 16) : (v16){0};
-        int r0 = 0;
-        for (; r0 + 4 <= rows; r0 += 4) {
-            v16 acc[4][2];
-            for (int r = 0; r < 4; r++) { acc[r][0] = b0; acc[r][1] = b1; }
-            for (int j = 0; j < k; j++) {
-                const v16 w0 = load16(panel + (size_t)j * 32), w1 = load16(panel + (size_t)j * 32 + 16);
-                for (int r = 0; r < 4; r++) {
-                    const float xv = x[(size_t)(r0 + r) * k + j];
-                    acc[r][0] += xv * w0;
-                    acc[r][1] += xv * w1;
-                }
-            }
-            for (int r = 0; r < 4; r++) memcpy(y + (size_t)(r0 + r) * n + c0, acc[r], sizeof acc[r]);
-        }
-        for (; r0 < rows; r0++) {  /* rows left over */
-            v16 acc0 = b0, acc1 = b1;
-            for (int j = 0; j < k; j++) {
-                const float xv = x[(size_t)r0 * k + j];
-                acc0 += xv * load16(panel + (size_t)j * 32);
-                acc1 += xv * load16(panel + (size_t)j * 32 + 16);
-            }
-            memcpy(y + (size_t)r0 * n + c0, &acc0, sizeof acc0);
-            memcpy(y + (size_t)r0 * n + c0 + 16, &acc1, sizeof acc1);
-        }
-    }
-}
 
 /* The LSTM cell on `rows` rows: gates (rows, 4H, order i f g o) = hh + x @ w_ih_t, activated in place in
  * act; c = f c_prev + i g, tanh_c = tanh(c), h = o tanh_c. */
 static void cell(int rows, int d, int h, const float *x, const float *hh, const float *w_ih_t, const float *c_prev,
                  float *act, float *c, float *tanh_c, float *h_out) {
     linear_t(rows, d, 4 * h, x, w_ih_t, NULL, act);
-    for (int r = 0; r < rows; r++) {
-        float *a = act + (size_t)r * 4 * h;
-        const float *hr = hh + (size_t)r * 4 * h;
-        for (int j = 0; j < 4 * h; j++) a[j] += hr[j];
-        for (int j = 0; j < 2 * h; j++) a[j] = sigmoidf(a[j]);
-        for (int j = 2 * h; j < 3 * h; j++) a[j] = tanhf(a[j]);
-        for (int j = 3 * h; j < 4 * h; j++) a[j] = sigmoidf(a[j]);
-        for (int j = 0; j < h; j++) {
-            const size_t q = (size_t)r * h + j;
-            c[q] = a[h + j] * c_prev[q] + a[j] * a[2 * h + j];
-            tanh_c[q] = tanhf(c[q]);
-            h_out[q] = a[3 * h + j] * tanh_c[q];
-        }
-    }
+    for (size_t r = 0; r < (size_t)rows; r++)
+        lstm_cell_row(h, act + r * 4 * h, hh + r * 4 * h, c_prev + r * h, c + r * h, tanh_c + r * h, h_out + r * h);
 }
 
 void rollout_step(int num_envs, int d, int h, int a,

@@ -51,17 +51,19 @@ def test_bad_flag_exits_nonzero_with_one_line(tmp_path, flags, message):
     assert not (tmp_path / "runs").exists()
 
 
-def test_rollout_kernel_without_a_compiler(tmp_path):
-    """No gcc on PATH and nothing cached: --rollout-kernel c refuses in one line; auto trains on the PyTorch step."""
+def test_c_kernels_without_a_compiler(tmp_path):
+    """No gcc on PATH and nothing cached: --rollout-kernel c or --update-kernel c refuses in one line; auto trains on
+    PyTorch."""
     env = {**os.environ, "PATH": str(tmp_path), "XDG_CACHE_HOME": str(tmp_path / "cache")}
-    run_c = subprocess.run([sys.executable, script("trident_ppo_lstm.py"), "--rollout-kernel", "c"], cwd=tmp_path, env=env,
-                           capture_output=True, text=True, timeout=120)
-    assert run_c.returncode == 2 and "--rollout-kernel c: kernels/rollout_step.c cannot be built" in run_c.stderr
-    assert len(run_c.stderr.strip().splitlines()) == 1 and not (tmp_path / "runs").exists()
+    for flag in ("--rollout-kernel", "--update-kernel"):
+        run_c = subprocess.run([sys.executable, script("trident_ppo_lstm.py"), flag, "c"], cwd=tmp_path, env=env,
+                               capture_output=True, text=True, timeout=120)
+        assert run_c.returncode == 2 and f"{flag} c: kernels/*.c cannot be built" in run_c.stderr
+        assert len(run_c.stderr.strip().splitlines()) == 1 and not (tmp_path / "runs").exists()
     run_auto = subprocess.run([sys.executable, script("trident_ppo_lstm.py"), *TINY, "--total-timesteps", "256", "--no-track",
                                "--no-save-model"], cwd=tmp_path, env=env, capture_output=True, text=True, timeout=300)
     assert run_auto.returncode == 0, run_auto.stderr
-    assert "using the PyTorch step" in run_auto.stderr and "iter 2/2 step 256" in run_auto.stdout
+    assert "using PyTorch" in run_auto.stderr and "iter 2/2 step 256" in run_auto.stdout
 
 
 def test_non_finite_loss_stops_the_run_without_writing_a_checkpoint(tmp_path):

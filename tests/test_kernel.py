@@ -4,7 +4,7 @@ import shutil
 import pytest
 import torch
 
-from trident_ppo_lstm import Agent, RolloutKernel, attack_and_step, load_rollout_kernel
+from trident_ppo_lstm import Agent, LSTMSequence, RolloutKernel, attack_and_step, load_kernels
 
 OBS_DIM, ACT_DIM, NUM_ENVS, EPS = 17, 6, 8, 0.15
 
@@ -41,7 +41,7 @@ def test_c_rollout_kernel_equals_the_pytorch_step_actor_mean_and_draw(attack_spa
     for mask in (torch.tensor([True, True, False, True, False, False, True, True]), torch.zeros(NUM_ENVS, dtype=torch.bool)):
         agent = make_agent(hidden)
         reference_agent = copy.deepcopy(agent)
-        kernel = RolloutKernel(load_rollout_kernel(), agent, NUM_ENVS, EPS, attack_space)
+        kernel = RolloutKernel(load_kernels(), agent, NUM_ENVS, EPS, attack_space)
         kernel.prepare()
         seen, *expected = reference_step(reference_agent, obs, state, start, mask, attack_space, seed=7)
         torch.manual_seed(7)
@@ -56,7 +56,7 @@ def test_c_rollout_kernel_equals_the_pytorch_step_actor_mean_and_draw(attack_spa
 
 def test_c_rollout_kernel_writes_into_the_storage_it_is_given():
     agent = make_agent(32)
-    kernel = RolloutKernel(load_rollout_kernel(), agent, NUM_ENVS, EPS, "raw")
+    kernel = RolloutKernel(load_kernels(), agent, NUM_ENVS, EPS, "raw")
     kernel.prepare()
     obs, state, start = torch.randn(NUM_ENVS, OBS_DIM), (torch.randn(1, NUM_ENVS, 32), torch.randn(1, NUM_ENVS, 32)), torch.zeros(NUM_ENVS)
     mask, noise = torch.ones(NUM_ENVS, dtype=torch.bool), torch.randn(NUM_ENVS, ACT_DIM)
@@ -80,7 +80,7 @@ def test_randn_draw_is_the_draw_of_torch_normal():
 
 def test_c_rollout_kernel_reads_the_running_statistics_and_weights_it_was_prepared_with():
     agent = make_agent(32)
-    kernel = RolloutKernel(load_rollout_kernel(), agent, NUM_ENVS, EPS, "raw")
+    kernel = RolloutKernel(load_kernels(), agent, NUM_ENVS, EPS, "raw")
     kernel.prepare()
     obs, state, start = torch.randn(NUM_ENVS, OBS_DIM), (torch.zeros(1, NUM_ENVS, 32), torch.zeros(1, NUM_ENVS, 32)), torch.ones(NUM_ENVS)
     mask, noise = torch.ones(NUM_ENVS, dtype=torch.bool), torch.zeros(NUM_ENVS, ACT_DIM)
@@ -93,3 +93,66 @@ def test_c_rollout_kernel_reads_the_running_statistics_and_weights_it_was_prepar
     kernel.prepare()
     expected = reference_step(reference_agent, obs, state, start, mask, "raw", 0)[6]
     torch.testing.assert_close(kernel.step(obs, state, start, mask, noise)[5], expected, rtol=1e-4, atol=1e-5)
+
+
+def lstm_and_grads(run, lstm, x, h0, c0, weight):
+    """Output of run(x, (h0, c0)) and the gradients of sum(output * weight) for the inputs and lstm's parameters."""
+    for t in (x, h0, c0, *lstm.parameters()):
+        t.grad = None
+    out = run(x, (h0, c0))
+    (out * weight).sum().backward()
+    return [out.detach()] + [t.grad.clone() for t in (x, h0, c0, lstm.weight_ih_l0, lstm.weight_hh_l0, lstm.bias_ih_l0, lstm.bias_hh_l0)]
+
+
+@pytest.mark.parametrize("T,B,D,H", [(32, 16, 17, 256), (32, 5, 17, 32), (7, 3, 4, 20)])  # 20: no 32-column panels
+def test_lstm_sequence_equals_nn_lstm_output_and_every_gradient(T, B, D, H):
+    torch.manual_seed(0)
+    lstm = torch.nn.LSTM(D, H)
+    x, h0, c0 = (torch.randn(*shape, requires_grad=True) for shape in ((T, B, D), (1, B, H), (1, B, H)))
+    weight = torch.randn(T, B, H)  # a gradient that differs at every step and unit
+    kernels = load_kernels()
+
+    def c_lstm(x, state):
+        return LSTMSequence.apply(kernels, x, state[0], state[1], lstm.weight_ih_l0, lstm.weight_hh_l0, lstm.bias_ih_l0, lstm.bias_hh_l0)
+
+    expected = lstm_and_grads(lambda x, state: lstm(x, state)[0], lstm, x, h0, c0, weight)
+    for got, ref in zip(lstm_and_grads(c_lstm, lstm, x, h0, c0, weight), expected):
+        torch.testing.assert_close(got, ref, rtol=1e-4, atol=1e-5)
+
+
+def test_lstm_sequence_gives_the_same_numbers_on_any_number_of_threads():
+    """The rows are split over torch's OpenMP threads; each row's arithmetic is the same on every split."""
+    torch.manual_seed(0)
+    lstm, kernels = torch.nn.LSTM(OBS_DIM, 64), load_kernels()
+    x, h0, c0 = (torch.randn(*shape, requires_grad=True) for shape in ((16, 13, OBS_DIM), (1, 13, 64), (1, 13, 64)))
+
+    def c_lstm(x, state):
+        return LSTMSequence.apply(kernels, x, state[0], state[1], lstm.weight_ih_l0, lstm.weight_hh_l0, lstm.bias_ih_l0, lstm.bias_hh_l0)
+
+    threads = torch.get_num_threads()
+    try:
+        results = []
+        for n in (1, 2, 3):
+            torch.set_num_threads(n)
+            results.append(lstm_and_grads(c_lstm, lstm, x, h0, c0, torch.ones(16, 13, 64))[:4])  # the kernel's outputs: h, dx, dh0, dc0
+    finally:
+        torch.set_num_threads(threads)
+    for other in results[1:]:
+        assert all(torch.equal(a, b) for a, b in zip(other, results[0]))
+
+
+def test_unroll_through_the_c_lstm_equals_nn_lstm_with_episode_boundaries():
+    """The update's unroll (fused, segments cut at episode starts) with agent.lstm_kernels set and without."""
+    agent = make_agent(32)
+    obs, starts = torch.randn(16, 6, OBS_DIM), torch.zeros(16, 6)
+    starts[5, 1] = starts[0, 2] = starts[9, 2] = starts[15, 4] = 1
+    init = (torch.randn(1, 6, 32), torch.randn(1, 6, 32))
+    results = []
+    for kernels in (None, load_kernels()):
+        agent.lstm_kernels = kernels
+        agent.zero_grad()
+        features = agent.unroll(obs, starts, init)
+        agent.get_value(features).pow(2).sum().backward()
+        results.append([features.detach()] + [p.grad.clone() for p in agent.lstm.parameters()])
+    for got, ref in zip(results[1], results[0]):
+        torch.testing.assert_close(got, ref, rtol=1e-4, atol=1e-5)
