@@ -2,6 +2,26 @@
  * the compiler picks the instructions -march=native allows) and the LSTM cell's elementwise part. */
 #include <math.h>
 #include <string.h>
+#include <omp.h>
+#ifdef __SSE__
+#include <xmmintrin.h>
+#endif
+
+/* In an OpenMP parallel region: this thread's rows r0..r1-1 of B (contiguous blocks, one per thread), with
+ * denormals flushed to zero in this thread for the block only (see rollout_step.c; the mode is per thread). */
+#ifdef __SSE__
+#define ROW_BLOCK(B)                                                                                      \
+    const int threads = omp_get_num_threads(), r0 = (B) * omp_get_thread_num() / threads,                 \
+              r1 = (B) * (omp_get_thread_num() + 1) / threads;                                             \
+    const unsigned int csr = _mm_getcsr();                                                                \
+    _mm_setcsr(csr | 0x8040)
+#define END_ROW_BLOCK _mm_setcsr(csr)
+#else
+#define ROW_BLOCK(B)                                                                                      \
+    const int threads = omp_get_num_threads(), r0 = (B) * omp_get_thread_num() / threads,                 \
+              r1 = (B) * (omp_get_thread_num() + 1) / threads
+#define END_ROW_BLOCK
+#endif
 
 static inline float sigmoidf(float x) { return 1.0f / (1.0f + expf(-x)); }
 

@@ -8,26 +8,6 @@
  * tests/test_kernel.py checks output and gradients equal to nn.LSTM.
  * float32, row-major; (T, B, ...) tensors are contiguous. Compiled with rollout_step.c (see there). */
 #include "linear.h"
-#include <omp.h>
-#ifdef __SSE__
-#include <xmmintrin.h>
-#endif
-
-/* In a parallel region: this thread's rows r0..r1-1 of B (contiguous blocks, one per thread), with denormals
- * flushed to zero in this thread for the block only (see rollout_step.c; the mode is per thread). */
-#ifdef __SSE__
-#define ROW_BLOCK(B)                                                                                      \
-    const int threads = omp_get_num_threads(), r0 = (B) * omp_get_thread_num() / threads,                 \
-              r1 = (B) * (omp_get_thread_num() + 1) / threads;                                             \
-    const unsigned int csr = _mm_getcsr();                                                                \
-    _mm_setcsr(csr | 0x8040)
-#define END_ROW_BLOCK _mm_setcsr(csr)
-#else
-#define ROW_BLOCK(B)                                                                                      \
-    const int threads = omp_get_num_threads(), r0 = (B) * omp_get_thread_num() / threads,                 \
-              r1 = (B) * (omp_get_thread_num() + 1) / threads
-#define END_ROW_BLOCK
-#endif
 
 /* Forward. x_proj (T, B, 4H) = x W_ih^T + b_ih + b_hh; w_hh_t = W_hh^T (H, 4H) packed by pack_panels.
  * Writes h (T, B, H) (the output), c and tanh(c) (T, B, H) and the activated gates (T, B, 4H), kept for the

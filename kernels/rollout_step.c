@@ -6,9 +6,6 @@
  * float32, row-major. Weights named *_t are transposed, (in, out). Compiled by trident_ppo_lstm.py with
  * gcc -O3 -march=native -ffast-math (vectorized expf/tanhf). */
 #include "linear.h"
-#ifdef __SSE__
-#include <xmmintrin.h>
-#endif
 
 /* The LSTM cell on `rows` rows: gates (rows, 4H, order i f g o) = hh + x @ w_ih_t, activated in place in
  * act; c = f c_prev + i g, tanh_c = tanh(c), h = o tanh_c. */
@@ -19,44 +16,25 @@ static void cell(int rows, int d, int h, const float *x, const float *hh, const 
         lstm_cell_row(h, act + r * 4 * h, hh + r * 4 * h, c_prev + r * h, c + r * h, tanh_c + r * h, h_out + r * h);
 }
 
-void rollout_step(int num_envs, int d, int h, int a,
-                  const float *obs_raw, const float *h_in, const float *c_in, const float *episode_start,
-                  const unsigned char *attack_mask, const float *noise, float eps, int normalized_space, float clip,
-                  float *obs_mean, float *obs_var, float *obs_count,
-                  const float *w_ih, const float *w_ih_t, const float *w_hh_t, const float *lstm_bias,
-                  const float *critic1_w, const float *critic1_w_t, const float *critic1_b, const float *critic2_w,
-                  const float *actor1_w_t, const float *actor1_b, const float *actor2_w_t, const float *actor2_b,
-                  const float *action_std,
-                  float *obs_seen, float *obs_norm, float *clean_norm, float *h_out, float *c_out, float *features,
-                  float *action_mean, float *action, float *work) {
+/* The step after the statistics' update, for a block of num_envs rows (envs): the rows never meet, so
+ * rollout_step gives each OpenMP thread its own block, pointers offset to its first row. */
+static void step_rows(int num_envs, int d, int h, int a,
+                      const float *obs_raw, const float *h_in, const float *c_in, const float *episode_start,
+                      const unsigned char *attack_mask, const float *noise, float eps, int normalized_space, float clip,
+                      const float *obs_mean, const float *obs_var,
+                      const float *w_ih, const float *w_ih_t, const float *w_hh_t, const float *lstm_bias,
+                      const float *critic1_w, const float *critic1_w_t, const float *critic1_b, const float *critic2_w,
+                      const float *actor1_w_t, const float *actor1_b, const float *actor2_w_t, const float *actor2_b,
+                      const float *action_std,
+                      float *obs_seen, float *obs_norm, float *clean_norm, float *h_out, float *c_out, float *features,
+                      float *action_mean, float *action, float *work) {
     const size_t B = num_envs, H = h, D = d;
     float *hh = work, *act = hh + B * 4 * H, *hh_att = act + B * 4 * H;  /* work: B * (20 H + 2 D) floats */
     float *h_prev = hh_att + B * 4 * H, *c_prev = h_prev + B * H, *cp_att = c_prev + B * H, *c_tmp = cp_att + B * H;
     float *tanh_c = c_tmp + B * H, *h_clean = tanh_c + B * H, *a1 = h_clean + B * H, *dv_dh = a1 + B * H;
     float *x_att = dv_dh + B * H, *dv_ds = x_att + B * D;
     int att[num_envs], n_att = 0;
-#ifdef __SSE__
-    /* flush denormals to zero inside this call only (they cost ~100 cycles each in the FMAs and expf); the
-     * caller's floating-point mode comes back on return, so no torch op is affected */
-    const unsigned int csr = _mm_getcsr();
-    _mm_setcsr(csr | 0x8040);  /* FTZ | DAZ */
-#endif
 
-    /* the running mean/var of the clean observations, updated with this batch first (Welford merge, as
-     * Agent.update_obs_rms; statistics of clean observations only) */
-    {
-        const float n = (float)B, count = *obs_count, total = count + n;
-        for (size_t k = 0; k < D; k++) {
-            float sum = 0.0f, sq = 0.0f;
-            for (size_t e = 0; e < B; e++) sum += obs_raw[e * D + k];
-            const float batch_mean = sum / n;
-            for (size_t e = 0; e < B; e++) { const float x = obs_raw[e * D + k] - batch_mean; sq += x * x; }
-            const float batch_var = sq / n, delta = batch_mean - obs_mean[k];
-            obs_var[k] = (obs_var[k] * count + batch_var * n + delta * delta * (count * n / total)) / total;
-            obs_mean[k] += delta * (n / total);
-        }
-        *obs_count = total;
-    }
     for (size_t e = 0; e < B; e++) {  /* the state is zeroed at an episode start (l.13) */
         const float keep = 1.0f - episode_start[e];
         for (size_t j = 0; j < H; j++) { h_prev[e * H + j] = h_in[e * H + j] * keep; c_prev[e * H + j] = c_in[e * H + j] * keep; }
@@ -113,6 +91,53 @@ void rollout_step(int num_envs, int d, int h, int a,
     /* a_t ~ N(mean, std): the noise is torch.randn's, the draw of torch.normal(mean, std) */
     for (size_t q = 0; q < B * (size_t)a; q++) action[q] = action_mean[q] + action_std[q % a] * noise[q];
     memcpy(features, h_out, sizeof(float) * B * H);  /* Phi_t into the rollout storage, h_t kept as the state */
+}
+
+void rollout_step(int num_envs, int d, int h, int a,
+                  const float *obs_raw, const float *h_in, const float *c_in, const float *episode_start,
+                  const unsigned char *attack_mask, const float *noise, float eps, int normalized_space, float clip,
+                  float *obs_mean, float *obs_var, float *obs_count,
+                  const float *w_ih, const float *w_ih_t, const float *w_hh_t, const float *lstm_bias,
+                  const float *critic1_w, const float *critic1_w_t, const float *critic1_b, const float *critic2_w,
+                  const float *actor1_w_t, const float *actor1_b, const float *actor2_w_t, const float *actor2_b,
+                  const float *action_std,
+                  float *obs_seen, float *obs_norm, float *clean_norm, float *h_out, float *c_out, float *features,
+                  float *action_mean, float *action, float *work) {
+#ifdef __SSE__
+    /* flush denormals to zero inside this call only (they cost ~100 cycles each in the FMAs and expf); the
+     * caller's floating-point mode comes back on return, so no torch op is affected */
+    const unsigned int csr = _mm_getcsr();
+    _mm_setcsr(csr | 0x8040);  /* FTZ | DAZ */
+#endif
+    const size_t B = num_envs, D = d;
+    /* the running mean/var of the clean observations, updated with this batch first (Welford merge, as
+     * Agent.update_obs_rms; statistics of clean observations only) */
+    {
+        const float n = (float)B, count = *obs_count, total = count + n;
+        for (size_t k = 0; k < D; k++) {
+            float sum = 0.0f, sq = 0.0f;
+            for (size_t e = 0; e < B; e++) sum += obs_raw[e * D + k];
+            const float batch_mean = sum / n;
+            for (size_t e = 0; e < B; e++) { const float x = obs_raw[e * D + k] - batch_mean; sq += x * x; }
+            const float batch_var = sq / n, delta = batch_mean - obs_mean[k];
+            obs_var[k] = (obs_var[k] * count + batch_var * n + delta * delta * (count * n / total)) / total;
+            obs_mean[k] += delta * (n / total);
+        }
+        *obs_count = total;
+    }
+#pragma omp parallel  /* on torch's threads (see lstm_sequence.c): each takes a block of envs */
+    {
+        ROW_BLOCK(num_envs);
+        if (r1 > r0) {
+            const size_t H = h, A = a;
+            step_rows(r1 - r0, d, h, a, obs_raw + r0 * D, h_in + r0 * H, c_in + r0 * H, episode_start + r0, attack_mask + r0, noise + r0 * A,
+                      eps, normalized_space, clip, obs_mean, obs_var, w_ih, w_ih_t, w_hh_t, lstm_bias, critic1_w, critic1_w_t, critic1_b,
+                      critic2_w, actor1_w_t, actor1_b, actor2_w_t, actor2_b, action_std, obs_seen + r0 * D, obs_norm + r0 * D,
+                      clean_norm + r0 * D, h_out + r0 * H, c_out + r0 * H, features + r0 * H, action_mean + r0 * A, action + r0 * A,
+                      work + r0 * (20 * H + 2 * D));
+        }
+        END_ROW_BLOCK;
+    }
 #ifdef __SSE__
     _mm_setcsr(csr);
 #endif

@@ -12,6 +12,7 @@ pytestmark = pytest.mark.skipif(shutil.which("gcc") is None, reason="the C rollo
 
 
 def make_agent(hidden):
+    torch.manual_seed(0)
     agent = Agent(OBS_DIM, ACT_DIM, hidden=hidden)
     agent.update_obs_rms(torch.randn(500, OBS_DIM) * 3 + 1)
     with torch.no_grad():  # weights away from their initial values (zero biases, orthogonal matrices)
@@ -67,6 +68,28 @@ def test_c_rollout_kernel_writes_into_the_storage_it_is_given():
     assert torch.equal(returned[3], returned[4][0][0])  # Phi_t is the new h
     with pytest.raises(ValueError, match="float32 contiguous"):
         kernel.step(obs, state, start, mask, noise, out=[x[:, 0] for x in storage])  # a strided slice: refused
+
+
+def test_c_rollout_kernel_gives_the_same_result_on_any_number_of_threads():
+    """The envs are split over torch's OpenMP threads, each thread its own block of rows (up to the last bit of
+    libm's vectorized tanh against its scalar one on a block's leftover elements)."""
+    obs, state = torch.randn(NUM_ENVS, OBS_DIM) * 3, (torch.randn(1, NUM_ENVS, 32), torch.randn(1, NUM_ENVS, 32))
+    start, mask, noise = torch.zeros(NUM_ENVS), torch.tensor([True, False, True, True, False, False, True, False]), torch.randn(NUM_ENVS, ACT_DIM)
+    threads, results = torch.get_num_threads(), []
+    try:
+        for n in (1, 2, 3):
+            torch.set_num_threads(n)
+            agent = make_agent(32)  # the same agent each time: make_agent draws from a fixed seed
+            kernel = RolloutKernel(load_kernels(), agent, NUM_ENVS, EPS, "raw")
+            kernel.prepare()
+            out = kernel.step(obs, state, start, mask, noise)
+            results.append([out[0], out[1], out[3], out[4][1], out[6], agent.obs_var.clone()])
+    finally:
+        torch.set_num_threads(threads)
+    for other in results[1:]:
+        assert torch.equal(other[0], results[0][0])  # the perturbation: the same sign of dV/ds everywhere
+        for a, b in zip(other[1:], results[0][1:]):
+            torch.testing.assert_close(a, b, rtol=1e-6, atol=1e-6)
 
 
 def test_randn_draw_is_the_draw_of_torch_normal():
