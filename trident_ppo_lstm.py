@@ -674,9 +674,9 @@ if __name__ == "__main__":
             optimizer.param_groups[0]["lr"] = frac * args.learning_rate
         first_prev_features = prev_features
         with torch.no_grad():  # the weights are fixed during the rollout
-            action_std = agent.actor_logstd.exp().expand(args.num_envs, act_dim)
+            action_std = agent.actor_logstd.exp().expand(args.num_envs, act_dim)  # the PyTorch step's
         if rollout_kernel is not None:
-            rollout_kernel.prepare()
+            rollout_kernel.prepare()  # the C step's copy of the weights and the std
         timer.lap("logging")
 
         # ---- Rollout with FGSM attacks (Alg. 1 l.4-15) ----

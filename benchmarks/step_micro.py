@@ -3,10 +3,11 @@
     python benchmarks/step_micro.py [--threads 2] [--json results/step_micro.json]
 
 Times, on 8 HalfCheetah-v5 envs: the autograd FGSM reference against the written-out fast path (and a
-plain nn.LSTM step) and against the C rollout kernel (statistics, fast path, actor mean and the draw in one call, beside the same
-in PyTorch), one update minibatch (16 sequences x 32 steps), its LSTM forward and backward
-alone and one head-sized matmul (512 x 256 x 256), and one vector-env step with
-per-env Python wrappers, with the batched vector wrappers TRIDENT uses, bare, and asynchronous.
+plain nn.LSTM step) and against the C rollout kernel (statistics, fast path, actor mean and the draw in
+one call, beside the same in PyTorch); one update minibatch (16 sequences x 32 steps) with nn.LSTM and
+with LSTMSequence, the LSTM's forward and backward alone (both ways) and one head-sized matmul
+(512 x 256 x 256); one vector-env step with per-env Python wrappers, with the batched vector wrappers
+TRIDENT uses, bare, and asynchronous.
 """
 import argparse
 import json
@@ -20,7 +21,7 @@ import numpy as np
 import torch
 
 sys.path.insert(0, os.path.dirname(os.path.dirname(os.path.abspath(__file__))))
-from trident_ppo_lstm import Agent, RolloutKernel, attack_and_step, evaluate_sequences, fgsm_attack, load_kernels, make_envs  # noqa: E402
+from trident_ppo_lstm import Agent, LSTMSequence, RolloutKernel, attack_and_step, evaluate_sequences, fgsm_attack, load_kernels, make_envs  # noqa: E402
 
 NUM_ENVS = 8
 
@@ -72,10 +73,12 @@ def main():
 
         results["pytorch_rollout_step_us"] = per_call_us(pytorch_rollout_step, 2000)
         try:
-            kernel = RolloutKernel(load_kernels(), agent, NUM_ENVS, 0.15, "raw")  # the same, in one C call
+            kernels = load_kernels()
         except (OSError, subprocess.CalledProcessError) as e:
-            print(f"step_micro.py: the C rollout kernel cannot be built ({type(e).__name__}); its timing is left out", file=sys.stderr)
+            kernels = None
+            print(f"step_micro.py: the C kernels cannot be built ({type(e).__name__}); their timings are left out", file=sys.stderr)
         else:
+            kernel = RolloutKernel(kernels, agent, NUM_ENVS, 0.15, "raw")  # the same, in one C call
             kernel.prepare()
             results["rollout_kernel_c_us"] = per_call_us(lambda: kernel.step(obs, state, start, mask, torch.randn(NUM_ENVS, 6)), 2000)
 
@@ -92,6 +95,10 @@ def main():
         optimizer.step()
 
     results["update_minibatch_us"] = per_call_us(minibatch, 50)
+    if kernels is not None:  # the same minibatch with the LSTM through LSTMSequence (--update-kernel c)
+        agent.lstm_kernels = kernels
+        results["update_minibatch_c_lstm_us"] = per_call_us(minibatch, 50)
+        agent.lstm_kernels = None
 
     lstm_init = (torch.randn(1, 16, 256), torch.randn(1, 16, 256))
 
@@ -99,6 +106,13 @@ def main():
         agent.lstm(seq_obs, lstm_init)[0].sum().backward()
 
     results["update_lstm_fwd_bwd_us"] = per_call_us(lstm_forward_backward, 50)
+    if kernels is not None:
+        lstm = agent.lstm
+
+        def lstm_sequence_forward_backward():  # the same through LSTMSequence
+            LSTMSequence.apply(kernels, seq_obs, *lstm_init, lstm.weight_ih_l0, lstm.weight_hh_l0, lstm.bias_ih_l0, lstm.bias_hh_l0).sum().backward()
+
+        results["update_lstm_sequence_c_fwd_bwd_us"] = per_call_us(lstm_sequence_forward_backward, 50)
     a, b = torch.randn(512, 256), torch.randn(256, 256)
     results["matmul_512x256x256_us"] = per_call_us(lambda: a @ b, 500)  # one head layer over the minibatch
 
