@@ -3,8 +3,9 @@
  * PyTorch step in trident_ppo_lstm.py (Agent.update_obs_rms, attack_and_step, agent.actor_mean,
  * torch.normal), written as plain loops so that a step costs one call instead of ~100 small torch ops;
  * tests/test_kernel.py checks it equal to the PyTorch version.
- * float32, row-major. Weights named *_t are transposed, (in, out). Compiled by trident_ppo_lstm.py with
- * gcc -O3 -march=native -ffast-math (vectorized expf/tanhf). */
+ * float32, row-major. Weights named *_t are transposed, (in, out). Compiled by trident_ppo_lstm.py
+ * (load_kernels, KERNEL_CFLAGS): gcc -O3 -march=native -ffast-math (vectorized expf/tanhf) -fopenmp (the
+ * envs split over torch's threads, see lstm_sequence.c). */
 #include "linear.h"
 
 /* The LSTM cell on `rows` rows: gates (rows, 4H, order i f g o) = hh + x @ w_ih_t, activated in place in
