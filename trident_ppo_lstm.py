@@ -407,10 +407,10 @@ def load_kernels():
     if not os.path.exists(library):
         os.makedirs(cache, exist_ok=True)
         with tempfile.TemporaryDirectory(dir=cache) as tmp:
-            objects = [f"{tmp}/{name[:-2]}.o" for name in KERNEL_FILES if name.endswith(".c")]
-            for obj in objects:
-                source = os.path.join(KERNEL_DIR, os.path.basename(obj)[:-2] + ".c")
-                subprocess.run(["gcc", *KERNEL_CFLAGS, "-c", source, "-o", obj], check=True, capture_output=True)
+            sources = [name for name in KERNEL_FILES if name.endswith(".c")]
+            objects = [f"{tmp}/{name[:-2]}.o" for name in sources]
+            for name, obj in zip(sources, objects):
+                subprocess.run(["gcc", *KERNEL_CFLAGS, "-c", os.path.join(KERNEL_DIR, name), "-o", obj], check=True, capture_output=True)
             subprocess.run(["gcc", "-shared", "-fopenmp", *objects, "-o", f"{tmp}/k.so", "-lm"], check=True, capture_output=True)
             os.replace(f"{tmp}/k.so", library)  # atomic: a concurrent run sees no half-written library
     kernels = ctypes.CDLL(library)
@@ -489,6 +489,8 @@ class LSTMSequence(torch.autograd.Function):
     def forward(ctx, kernels, x, h0, c0, w_ih, w_hh, b_ih, b_hh):
         T, B, D = x.shape
         H = w_hh.shape[1]
+        if any(t.dtype != torch.float32 for t in (x, h0, c0, w_ih, w_hh, b_ih, b_hh)):  # the C side reads raw float32 memory
+            raise TypeError("LSTMSequence works in float32 only")
         x, h0, c0 = x.contiguous(), h0.contiguous(), c0.contiguous()
         x_proj = torch.addmm(b_ih + b_hh, x.view(T * B, D), w_ih.t())  # (T*B, 4H): x W_ih^T + b for every step at once
         h, c, tanh_c, gates = torch.empty(T, B, H), torch.empty(T, B, H), torch.empty(T, B, H), torch.empty(T, B, 4 * H)

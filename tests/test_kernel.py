@@ -179,3 +179,10 @@ def test_unroll_through_the_c_lstm_equals_nn_lstm_with_episode_boundaries():
         results.append([features.detach()] + [p.grad.clone() for p in agent.lstm.parameters()])
     for got, ref in zip(results[1], results[0]):
         torch.testing.assert_close(got, ref, rtol=1e-4, atol=1e-5)
+
+
+def test_lstm_sequence_refuses_other_dtypes():
+    lstm = torch.nn.LSTM(OBS_DIM, 32).double()
+    x, h0 = torch.zeros(4, 2, OBS_DIM, dtype=torch.float64), torch.zeros(1, 2, 32, dtype=torch.float64)
+    with pytest.raises(TypeError, match="float32"):
+        LSTMSequence.apply(load_kernels(), x, h0, h0, lstm.weight_ih_l0, lstm.weight_hh_l0, lstm.bias_ih_l0, lstm.bias_hh_l0)
