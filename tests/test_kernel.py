@@ -21,6 +21,12 @@ def make_agent(hidden):
     return agent
 
 
+def prepared_kernel(agent, attack_space="raw"):
+    kernel = RolloutKernel(load_kernels(), agent, NUM_ENVS, EPS, attack_space)
+    kernel.prepare()
+    return kernel
+
+
 def reference_step(agent, obs, state, start, mask, attack_space, seed):
     """The PyTorch rollout step the kernel replaces: statistics, attack_and_step, actor mean, torch.normal."""
     agent.update_obs_rms(obs)
@@ -42,8 +48,7 @@ def test_c_rollout_kernel_equals_the_pytorch_step_actor_mean_and_draw(attack_spa
     for mask in (torch.tensor([True, True, False, True, False, False, True, True]), torch.zeros(NUM_ENVS, dtype=torch.bool)):
         agent = make_agent(hidden)
         reference_agent = copy.deepcopy(agent)
-        kernel = RolloutKernel(load_kernels(), agent, NUM_ENVS, EPS, attack_space)
-        kernel.prepare()
+        kernel = prepared_kernel(agent, attack_space)
         seen, *expected = reference_step(reference_agent, obs, state, start, mask, attack_space, seed=7)
         torch.manual_seed(7)
         c_seen, c_norm, c_clean, c_features, (c_h, c_c), c_mean, c_action = kernel.step(obs, state, start, mask, torch.randn(NUM_ENVS, ACT_DIM))
@@ -57,8 +62,7 @@ def test_c_rollout_kernel_equals_the_pytorch_step_actor_mean_and_draw(attack_spa
 
 def test_c_rollout_kernel_writes_into_the_storage_it_is_given():
     agent = make_agent(32)
-    kernel = RolloutKernel(load_kernels(), agent, NUM_ENVS, EPS, "raw")
-    kernel.prepare()
+    kernel = prepared_kernel(agent)
     obs, state, start = torch.randn(NUM_ENVS, OBS_DIM), (torch.randn(1, NUM_ENVS, 32), torch.randn(1, NUM_ENVS, 32)), torch.zeros(NUM_ENVS)
     mask, noise = torch.ones(NUM_ENVS, dtype=torch.bool), torch.randn(NUM_ENVS, ACT_DIM)
     storage = [torch.zeros(4, NUM_ENVS, width) for width in (OBS_DIM, OBS_DIM, 32, ACT_DIM)]  # (num_steps, num_envs, ...)
@@ -80,8 +84,7 @@ def test_c_rollout_kernel_gives_the_same_result_on_any_number_of_threads():
         for n in (1, 2, 3):
             torch.set_num_threads(n)
             agent = make_agent(32)  # the same agent each time: make_agent draws from a fixed seed
-            kernel = RolloutKernel(load_kernels(), agent, NUM_ENVS, EPS, "raw")
-            kernel.prepare()
+            kernel = prepared_kernel(agent)
             out = kernel.step(obs, state, start, mask, noise)
             results.append([out[0], out[1], out[3], out[4][1], out[6], agent.obs_var.clone()])
     finally:
@@ -103,8 +106,7 @@ def test_randn_draw_is_the_draw_of_torch_normal():
 
 def test_c_rollout_kernel_reads_the_running_statistics_and_weights_it_was_prepared_with():
     agent = make_agent(32)
-    kernel = RolloutKernel(load_kernels(), agent, NUM_ENVS, EPS, "raw")
-    kernel.prepare()
+    kernel = prepared_kernel(agent)
     obs, state, start = torch.randn(NUM_ENVS, OBS_DIM), (torch.zeros(1, NUM_ENVS, 32), torch.zeros(1, NUM_ENVS, 32)), torch.ones(NUM_ENVS)
     mask, noise = torch.ones(NUM_ENVS, dtype=torch.bool), torch.zeros(NUM_ENVS, ACT_DIM)
     agent.update_obs_rms(torch.randn(64, OBS_DIM) * 5 - 2)  # the statistics also move outside the kernel: read in place
