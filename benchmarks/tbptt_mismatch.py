@@ -62,7 +62,7 @@ def main():
         stored = (torch.cat([states[k * L][0] for k in range(args.steps // L)], 1), torch.cat([states[k * L][1] for k in range(args.steps // L)], 1))
         row = {}
         with torch.no_grad():
-            for init_name, init in (("zero", None), ("stored", stored)):
+            for init_name, init in (("zero", agent.zero_state(stored[0].shape[1])), ("stored", stored)):
                 dist = agent.action_dist(agent.unroll(seq(seen), seq(starts), init))
                 row[init_name] = float((((seq(actions) - dist.mean) / dist.stddev) ** 2).mean())
         report["seq_len"][L] = row

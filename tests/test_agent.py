@@ -4,7 +4,7 @@ import numpy as np
 import pytest
 import torch
 
-from trident_ppo_lstm import Agent, evaluate_sequences, focal_loss, load_agent, save_checkpoint, Args
+from trident_ppo_lstm import Agent, Args, evaluate_sequences, focal_loss, load_agent, save_checkpoint
 
 OBS_DIM, ACT_DIM, HIDDEN, T, B = 17, 6, 32, 16, 6
 
@@ -53,7 +53,7 @@ def test_tbptt_unroll_resets_the_state_inside_a_sequence():
     agent = Agent(OBS_DIM, ACT_DIM, HIDDEN)
     obs, starts = sequences_with_boundaries()
     with torch.no_grad():
-        for init in (None, stored_state()):
+        for init in (agent.zero_state(B), stored_state()):
             features = agent.unroll(obs, starts, init)
             after_boundary = agent.lstm(obs[5:, 1:2])[0]  # episode that starts at step 5, from a zero state
             torch.testing.assert_close(features[5:, 1:2], after_boundary)
@@ -64,26 +64,6 @@ def stored_state():
     return torch.randn(1, B, HIDDEN), torch.randn(1, B, HIDDEN)
 
 
-def test_fused_unroll_equals_masked_step_loop_in_values_and_gradients():
-    agent = Agent(OBS_DIM, ACT_DIM, HIDDEN)
-    no_boundary_starts = torch.zeros(T, B)
-    no_boundary_starts[0, 2] = 1  # one sequence opens an episode: its stored state must be dropped
-    mid_episode_obs, mid_episode_starts = sequences_with_boundaries()
-    mid_episode_starts[0, :4] = 0  # sequences 0-3 continue an episode: their first segment keeps the stored state
-    cases = [(*sequences_with_boundaries(), None), (torch.randn(T, B, OBS_DIM), torch.zeros(T, B), None),
-             (*sequences_with_boundaries(), stored_state()), (torch.randn(T, B, OBS_DIM), no_boundary_starts, stored_state()),
-             (mid_episode_obs, mid_episode_starts, stored_state())]
-    for obs, starts, init in cases:
-        fast = agent.unroll(obs, starts, init)
-        slow = agent.unroll_masked_loop(obs, starts, init or agent.zero_state(B))[0]
-        torch.testing.assert_close(fast, slow, rtol=1e-5, atol=1e-6)
-        weights = torch.randn_like(fast)
-        grads_fast = torch.autograd.grad((fast * weights).sum(), list(agent.lstm.parameters()))
-        grads_slow = torch.autograd.grad((slow * weights).sum(), list(agent.lstm.parameters()))
-        for gf, gs in zip(grads_fast, grads_slow):
-            torch.testing.assert_close(gf, gs, rtol=1e-4, atol=1e-5)
-
-
 @pytest.mark.parametrize("init", [None, "stored"])
 def test_ratio_is_one_at_the_first_minibatch(init):
     agent = Agent(OBS_DIM, ACT_DIM, HIDDEN)
@@ -92,10 +72,10 @@ def test_ratio_is_one_at_the_first_minibatch(init):
     with torch.no_grad():
         features = agent.unroll(obs, starts, init)
         actions = agent.action_dist(features).sample()
-        _, old_logprob, _, old_value = evaluate_sequences(agent, obs, starts, actions, init)  # whole batch, as after the rollout
-    for mb in (np.array([4, 0, 2]), np.array([1, 3, 5])):  # minibatches mixing fused and looped sequences
+        _, old_logprob, _, old_value = evaluate_sequences(agent, Agent.unroll, obs, starts, actions, init)  # whole batch, as after the rollout
+    for mb in (np.array([4, 0, 2]), np.array([1, 3, 5])):  # minibatches mixing sequences with and without boundaries
         mb_init = (init[0][:, mb], init[1][:, mb])
-        _, new_logprob, _, new_value = evaluate_sequences(agent, obs[:, mb], starts[:, mb], actions[:, mb], mb_init)
+        _, new_logprob, _, new_value = evaluate_sequences(agent, Agent.unroll, obs[:, mb], starts[:, mb], actions[:, mb], mb_init)
         ratio = (new_logprob - old_logprob[:, mb]).exp()
         torch.testing.assert_close(ratio, torch.ones_like(ratio), rtol=0, atol=1e-5)
         torch.testing.assert_close(new_value, old_value[:, mb], rtol=1e-5, atol=1e-6)
@@ -116,10 +96,10 @@ def test_checkpoint_round_trip_gives_the_same_actions(tmp_path):
     with torch.no_grad():
         for net in (agent, rebuilt):
             net.eval()
-        a1 = agent.action_dist(agent.unroll(agent.normalize(obs_raw), starts)).mean
-        a2 = rebuilt.action_dist(rebuilt.unroll(rebuilt.normalize(obs_raw), starts)).mean
-        logit1 = agent.detect(agent.unroll(agent.normalize(obs_raw), starts)[:-1], agent.normalize(obs_raw)[1:])[2]
-        logit2 = rebuilt.detect(rebuilt.unroll(rebuilt.normalize(obs_raw), starts)[:-1], rebuilt.normalize(obs_raw)[1:])[2]
+        f1, f2 = (net.unroll(net.normalize(obs_raw), starts, net.zero_state(4)) for net in (agent, rebuilt))
+        a1, a2 = agent.action_dist(f1).mean, rebuilt.action_dist(f2).mean
+        logit1 = agent.detect(f1[:-1], agent.normalize(obs_raw)[1:])[2]
+        logit2 = rebuilt.detect(f2[:-1], rebuilt.normalize(obs_raw)[1:])[2]
     assert torch.equal(a1, a2) and torch.equal(logit1, logit2)
 
 
@@ -142,7 +122,7 @@ def test_stored_state_unroll_reproduces_the_rollout_features():
         for k in range(2):
             chunk = slice(k * T, (k + 1) * T)
             torch.testing.assert_close(agent.unroll(obs[chunk], starts[chunk], stored[k]), rollout[chunk], rtol=1e-5, atol=1e-6)
-        zero_start = agent.unroll(obs[T:], starts[T:])
+        zero_start = agent.unroll(obs[T:], starts[T:], agent.zero_state(3))
     assert not torch.allclose(zero_start[:, 1:], rollout[T:, 1:], atol=1e-3)
 
 
@@ -157,35 +137,10 @@ def test_running_normalization_tracks_the_mean_and_variance_of_every_observation
     torch.testing.assert_close(agent.obs_var.double(), flat.var(0, correction=0), rtol=1e-4, atol=1e-4)
 
 
-def test_rollout_sampling_is_the_policy_distributions_draw():
-    agent = Agent(OBS_DIM, ACT_DIM, HIDDEN)
-    features = torch.randn(8, HIDDEN)
-    with torch.no_grad():
-        torch.manual_seed(3)
-        expected = agent.action_dist(features).sample()
-        torch.manual_seed(3)
-        fast = torch.normal(agent.actor_mean(features), agent.actor_logstd.exp().expand(8, ACT_DIM))  # as the rollout draws
-    assert torch.equal(fast, expected)
-
-
-def test_fused_update_loss_equals_the_masked_step_loop_in_loss_and_every_gradient():
-    """The minibatch loss (policy, value, entropy and detection terms) through the fused unroll and through
-    the masked step loop: same loss and same gradients for every parameter, with and without boundaries."""
-    agent = Agent(OBS_DIM, ACT_DIM, HIDDEN)
-    actions, advantages, returns, labels = torch.randn(T, B, ACT_DIM), torch.randn(T, B), torch.randn(T, B), (torch.rand(T, B) < 0.3).float()
-
-    def loss_of(features, obs):
-        dist = agent.action_dist(features)
-        logprob, entropy, value = dist.log_prob(actions).sum(-1), dist.entropy().sum(-1), agent.get_value(features)
-        obs_pred, _, logits = agent.detect(features[:-1].detach(), obs[1:])
-        return ((-advantages * logprob.exp()).mean() + 0.5 * ((value - returns) ** 2).mean() - 0.01 * entropy.mean()
-                + focal_loss(logits, labels[1:]).mean() + 0.1 * ((obs_pred - obs[1:]) ** 2).mean())
-
-    for obs, starts in (sequences_with_boundaries(), (torch.randn(T, B, OBS_DIM), torch.zeros(T, B))):
-        init = stored_state()
-        fast_loss = loss_of(agent.unroll(obs, starts, init), obs)
-        slow_loss = loss_of(agent.unroll_masked_loop(obs, starts, init)[0], obs)
-        torch.testing.assert_close(fast_loss, slow_loss, rtol=1e-5, atol=1e-6)
-        params = list(agent.parameters())
-        for gf, gs in zip(torch.autograd.grad(fast_loss, params), torch.autograd.grad(slow_loss, params)):
-            torch.testing.assert_close(gf, gs, rtol=1e-4, atol=1e-5)
+def test_checkpoint_keeps_the_normalization_clip(tmp_path):
+    agent = Agent(OBS_DIM, ACT_DIM, HIDDEN, clip_obs=5.0)
+    save_checkpoint(str(tmp_path / "a.pt"), agent, Args(hidden=HIDDEN), global_step=1, iteration=1)
+    rebuilt, checkpoint = load_agent(str(tmp_path / "a.pt"))
+    assert checkpoint["clip_obs"] == 5.0 and rebuilt.clip_obs == 5.0
+    far = torch.full((1, OBS_DIM), 1e3)
+    assert torch.all(rebuilt.normalize(far) == 5.0)

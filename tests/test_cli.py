@@ -3,13 +3,14 @@ import glob
 import json
 import os
 import re
+import shutil
 import subprocess
 import sys
 
 import pytest
 import torch
 
-from conftest import script
+from conftest import ROOT, script
 
 TINY = ["--num-envs", "2", "--num-steps", "64", "--seq-len", "16", "--num-minibatches", "2", "--update-epochs", "2"]
 
@@ -51,19 +52,71 @@ def test_bad_flag_exits_nonzero_with_one_line(tmp_path, flags, message):
     assert not (tmp_path / "runs").exists()
 
 
-def test_c_kernels_without_a_compiler(tmp_path):
-    """No gcc on PATH and nothing cached: --rollout-kernel c or --update-kernel c refuses in one line; auto trains on
-    PyTorch."""
+def scalars(run_dir, tag):
+    from tensorboard.backend.event_processing.event_accumulator import EventAccumulator
+
+    events = EventAccumulator(run_dir)
+    events.Reload()
+    return [s.value for s in events.Scalars(tag)]
+
+
+@pytest.mark.parametrize("accel", ["auto", "off"])
+def test_first_minibatch_ratio_is_one_on_the_path_training_takes(tmp_path, accel):
+    """Through a real run: Hopper falls often, so episodes start inside TBPTT sequences; at the first minibatch
+    of every update the recomputed log-probs equal the acting policy's (ratio 1, approx_kl 0)."""
+    result = run([*TINY, "--env-id", "Hopper-v5", "--total-timesteps", "1024", "--accel", accel, "--no-save-model"],
+                 tmp_path)
+    assert result.returncode == 0, result.stderr
+    (run_dir,) = glob.glob(str(tmp_path / "runs" / "*"))
+    assert len(scalars(run_dir, "charts/episodic_length")) > 8  # boundaries inside the sequences
+    errors = scalars(run_dir, "losses/first_minibatch_ratio_error")
+    assert len(errors) == 8 and max(errors) < 1e-4, errors
+
+
+def test_the_script_without_accel_trains_after_one_line(tmp_path):
+    """A copy of the script alone, as a user takes it: no accel/ beside it."""
+    shutil.copy(script("trident_ppo_lstm.py"), tmp_path)
+    result = subprocess.run([sys.executable, "trident_ppo_lstm.py", *TINY, "--total-timesteps", "256", "--no-track",
+                             "--no-save-model"], cwd=tmp_path, capture_output=True, text=True, timeout=300)
+    assert result.returncode == 0, result.stderr
+    assert result.stderr.strip().splitlines() == [
+        "accelerator absent (no accel/ beside the script): running the readable PyTorch path"]
+    assert "iter 2/2 step 256" in result.stdout
+
+
+def test_an_edited_copy_trains_on_its_own_code(tmp_path):
+    """A copy whose critic uses ReLU: accel refuses it in one line, and the run trains on the script's code."""
+    source = open(script("trident_ppo_lstm.py")).read()
+    critic = "layer_init(nn.Linear(hidden, hidden)), nn.Tanh(), layer_init(nn.Linear(hidden, 1), std=1.0),"
+    assert source.count(critic) == 1
+    (tmp_path / "edited.py").write_text(source.replace(critic, critic.replace("nn.Tanh()", "nn.ReLU()")))
+    result = subprocess.run([sys.executable, "edited.py", *TINY, "--total-timesteps", "256", "--no-track",
+                             "--no-save-model"], cwd=tmp_path, capture_output=True, text=True, timeout=300,
+                            env={**os.environ, "PYTHONPATH": ROOT})
+    assert result.returncode == 0, result.stderr
+    assert result.stderr.strip().splitlines() == [
+        "accel: refused: agent.critic is not Linear-Tanh-Linear (['Linear', 'ReLU', 'Linear']); running the readable "
+        "PyTorch path"]
+    assert "iter 2/2 step 256" in result.stdout
+
+
+def test_without_a_compiler_the_rollout_step_is_the_readable_one(tmp_path):
     env = {**os.environ, "PATH": str(tmp_path), "XDG_CACHE_HOME": str(tmp_path / "cache")}
-    for flag in ("--rollout-kernel", "--update-kernel"):
-        run_c = subprocess.run([sys.executable, script("trident_ppo_lstm.py"), flag, "c"], cwd=tmp_path, env=env,
-                               capture_output=True, text=True, timeout=120)
-        assert run_c.returncode == 2 and f"{flag} c: kernels/*.c cannot be built" in run_c.stderr
-        assert len(run_c.stderr.strip().splitlines()) == 1 and not (tmp_path / "runs").exists()
-    run_auto = subprocess.run([sys.executable, script("trident_ppo_lstm.py"), *TINY, "--total-timesteps", "256", "--no-track",
-                               "--no-save-model"], cwd=tmp_path, env=env, capture_output=True, text=True, timeout=300)
-    assert run_auto.returncode == 0, run_auto.stderr
-    assert "using PyTorch" in run_auto.stderr and "iter 2/2 step 256" in run_auto.stdout
+    result = subprocess.run([sys.executable, script("trident_ppo_lstm.py"), *TINY, "--total-timesteps", "256",
+                             "--no-track", "--no-save-model"], cwd=tmp_path, env=env, capture_output=True, text=True,
+                            timeout=300)
+    assert result.returncode == 0, result.stderr
+    assert "the C rollout step cannot be built or loaded" in result.stderr and "iter 2/2 step 256" in result.stdout
+
+
+def test_an_env_that_terminates_where_it_truncates_needs_no_bootstrap(tmp_path):
+    """Every env ends both ways at the same step: the set of envs to bootstrap is empty, and the loop goes on."""
+    result = subprocess.run([sys.executable, script("trident_ppo_lstm.py"), *TINY, "--env-id", "stub_envs:BothEnds-v0",
+                             "--total-timesteps", "256", "--no-track", "--no-save-model"], cwd=tmp_path,
+                            capture_output=True, text=True, timeout=300,
+                            env={**os.environ, "PYTHONPATH": os.path.join(ROOT, "tests")})
+    assert result.returncode == 0, result.stderr
+    assert "iter 2/2 step 256" in result.stdout
 
 
 def test_non_finite_loss_stops_the_run_without_writing_a_checkpoint(tmp_path):
@@ -108,7 +161,7 @@ def test_benchmark_runs_its_entries_and_writes_json(tmp_path):
     assert result.returncode == 0, result.stderr
     report = json.loads(out.read_text())
     trident = report["results"]["trident_default"]
-    assert set(trident["phase_seconds"]) >= {"env", "forward", "fgsm", "update"}
+    assert set(trident["phase_seconds"]) == {"rollout", "update"} and trident["accel"][0].startswith("accel: using")
     assert trident["sps"] > 0 and len(trident["sps_samples"]) == 1 and report["results"]["random"]["sps"] > 0
     assert report["results"]["random_bare"]["sps"] > 0
     assert "x random actions, TRIDENT's vector env" in result.stdout and "x random actions, bare SyncVectorEnv" in result.stdout

@@ -1,7 +1,7 @@
 import pytest
 import torch
 
-from trident_ppo_lstm import Agent, attack_and_step, fgsm_attack
+from trident_ppo_lstm import Agent, fgsm_attack, rollout_step
 
 OBS_DIM, ACT_DIM, NUM_ENVS, EPS = 17, 6, 8, 0.15
 
@@ -67,24 +67,35 @@ def test_batched_fgsm_equals_per_env_fgsm():
         torch.testing.assert_close(batched[e : e + 1], single)
 
 
-@pytest.mark.parametrize("attack_space", ["raw", "normalized"])
-def test_fast_rollout_step_equals_fgsm_then_lstm_step(attack_space):
-    """attack_and_step (gradient written out) == fgsm_attack (autograd) + normalize + step_lstm."""
+def test_rollout_step_labels_attacked_only_where_a_perturbation_reached_the_agent():
     agent = make_agent()
-    obs = torch.randn(NUM_ENVS, OBS_DIM) * 3
-    obs[0, 0] = 1e3  # a dimension beyond the normalization clip: no gradient flows there
-    state = random_state(NUM_ENVS)
-    start = torch.tensor([0, 1, 0, 0, 0, 1, 0, 0], dtype=torch.float32)
-    mask = torch.tensor([True, True, False, True, False, False, True, True])
-    attacked = fgsm_attack(agent, obs, state, start, EPS, mask, attack_space)
+    obs, state, start = torch.randn(NUM_ENVS, OBS_DIM), random_state(NUM_ENVS), torch.zeros(NUM_ENVS)
+    mask = torch.tensor([True, False, True, True, False, False, True, False])
+    obs_norm, clean_norm, *_, labels = rollout_step(agent, obs, state, start, mask, EPS, "raw")
+    assert torch.equal(labels, mask) and torch.equal(labels, (obs_norm != clean_norm).any(1))
+    assert not rollout_step(agent, obs, state, start, mask, 0.0, "raw")[-1].any()  # eps 0: nothing applied, y = 0
+    agent.obs_count.fill_(1e9)  # statistics that this batch barely moves
+    far = agent.obs_mean + 1e3 * torch.sqrt(agent.obs_var)  # every dimension past the clip: no gradient, no perturbation
+    *_, labels = rollout_step(agent, far.expand(NUM_ENVS, OBS_DIM), state, start, mask, EPS, "raw")
+    assert not labels.any()
+
+
+def test_rollout_step_is_fgsm_then_the_lstm_step_and_a_draw_of_the_policy():
+    agent = make_agent()
+    obs, state = torch.randn(NUM_ENVS, OBS_DIM) * 3, random_state(NUM_ENVS)
+    start, mask = torch.tensor([0, 1, 0, 0, 0, 1, 0, 0], dtype=torch.float32), torch.ones(NUM_ENVS, dtype=torch.bool)
+    reference = make_agent()
+    reference.load_state_dict(agent.state_dict())
+    torch.manual_seed(5)
+    obs_norm, clean_norm, features, (h, c), action, _ = rollout_step(agent, obs, state, start, mask, EPS, "raw")
+    reference.update_obs_rms(obs)  # the statistics take the clean observation first
+    attacked = fgsm_attack(reference, obs, state, start, EPS, mask)
     with torch.no_grad():
-        features, (h, c) = agent.step_lstm(agent.normalize(attacked), state, start)
-    seen, obs_norm, clean_norm, fast_features, (fast_h, fast_c) = attack_and_step(agent, obs, state, start, EPS, mask, attack_space)
-    torch.testing.assert_close(seen, attacked)
-    assert torch.all((seen - obs)[0, 0] == 0)
-    torch.testing.assert_close(obs_norm, agent.normalize(attacked))
-    torch.testing.assert_close(clean_norm, agent.normalize(obs))
-    for fast, ref in ((fast_features, features), (fast_h, h), (fast_c, c)):
-        torch.testing.assert_close(fast, ref, rtol=1e-5, atol=1e-6)
-    unattacked = attack_and_step(agent, obs, state, start, EPS, torch.zeros(NUM_ENVS, dtype=torch.bool))
-    assert torch.equal(unattacked[0], obs)
+        expected_features, (expected_h, _) = reference.step_lstm(reference.normalize(attacked), state, start)
+        torch.manual_seed(5)
+        expected_action = reference.action_dist(expected_features).sample()
+    torch.testing.assert_close(obs_norm, reference.normalize(attacked))
+    torch.testing.assert_close(clean_norm, reference.normalize(obs))
+    torch.testing.assert_close(features, expected_features)
+    torch.testing.assert_close(h[0], expected_h[0])
+    torch.testing.assert_close(action, expected_action)

@@ -1,4 +1,4 @@
-/* What the C kernels share: float32 row-major matmuls on AVX-512-sized vectors (GCC vector extensions, so
+/* The rollout step's building blocks: float32 row-major matmuls on AVX-512-sized vectors (GCC vector extensions, so
  * the compiler picks the instructions -march=native allows) and the LSTM cell's elementwise part. */
 #include <math.h>
 #include <string.h>
@@ -46,7 +46,7 @@ static inline __attribute__((always_inline)) void panel_block(int R, int k, int 
 }
 
 /* y (rows, n) = bias + x (rows, k) @ w (k, n); bias may be NULL (zero). When n is a multiple of 32, w comes
- * packed in panels of 32 columns (trident_ppo_lstm.pack_panels: panel p holds columns 32p..32p+31 of
+ * packed in panels of 32 columns (accel.pack_panels: panel p holds columns 32p..32p+31 of
  * every row, contiguous), so each panel streams from memory in order while 8 rows x 32 columns
  * accumulate in registers. Otherwise w is plain row-major. */
 static void linear_t(int rows, int k, int n, const float *restrict x, const float *restrict w,

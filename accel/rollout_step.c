@@ -1,11 +1,12 @@
-/* TRIDENT's rollout step in one call: Alg. 1 l.6-10 (FGSM on -V in raw space, then the LSTM step on what
- * the agent sees), the actor's mean and the action's draw, for a batch of envs. It is the rollout's
- * PyTorch step in trident_ppo_lstm.py (Agent.update_obs_rms, attack_and_step, agent.actor_mean,
- * torch.normal), written as plain loops so that a step costs one call instead of ~100 small torch ops;
- * tests/test_kernel.py checks it equal to the PyTorch version.
- * float32, row-major. Weights named *_t are transposed, (in, out). Compiled by trident_ppo_lstm.py
- * (load_kernels, KERNEL_CFLAGS): gcc -O3 -march=native -ffast-math (vectorized expf/tanhf) -fopenmp (the
- * envs split over torch's threads, see lstm_sequence.c). */
+/* TRIDENT's rollout step in one call: Alg. 1 l.6-10 (FGSM on -V in raw space, with dV/ds written out, then
+ * the LSTM step on what the agent sees), the actor's mean and the action's draw, for a batch of envs. It is
+ * trident_ppo_lstm.rollout_step (update_obs_rms, fgsm_attack, step_lstm, action_dist(...).sample()) written
+ * as plain loops, so that a step costs one call instead of ~100 small torch ops; accel.attach checks it
+ * against the script's own rollout_step on the live agent before it is used (tests/test_accel.py).
+ * float32, row-major. Weights named *_t are transposed, (in, out). Compiled by accel/__init__.py
+ * (load_library, CFLAGS): gcc -O3 -march=native -ffast-math (vectorized expf/tanhf) -fopenmp. Loaded after
+ * torch, the libgomp.so.1 torch already holds is the one used: these are torch's own intra-op threads and
+ * torch.set_num_threads (--threads) sets how many (tested with accel_threads below). */
 #include "linear.h"
 
 /* The LSTM cell on `rows` rows: gates (rows, 4H, order i f g o) = hh + x @ w_ih_t, activated in place in
@@ -126,7 +127,7 @@ void rollout_step(int num_envs, int d, int h, int a,
         }
         *obs_count = total;
     }
-#pragma omp parallel  /* on torch's threads (see lstm_sequence.c): each takes a block of envs */
+#pragma omp parallel  /* on torch's threads (see the top): each takes a block of envs */
     {
         ROW_BLOCK(num_envs);
         if (r1 > r0) {
@@ -142,4 +143,15 @@ void rollout_step(int num_envs, int d, int h, int a,
 #ifdef __SSE__
     _mm_setcsr(csr);
 #endif
+}
+
+/* How many threads a parallel region of this library gets: the test that --threads governs them. */
+int accel_threads(void) {
+    int n = 0;
+#pragma omp parallel
+    {
+#pragma omp single
+        n = omp_get_num_threads();
+    }
+    return n;
 }
