@@ -1,16 +1,27 @@
 """Evaluate checkpoints clean and under a suite of observation attacks, with full detection metrics.
 
-    python eval.py runs/<run>/trident.pt                       # the paper's Table 1 (FGSM and clean)
-    python eval.py a.pt b.pt --attack fgsm pgd mad random gaussian none --json results/table.json
+    python eval.py runs/<run>/trident.pt                       # the paper's Table 1 (FGSM and clean), 200 episodes
+    python eval.py a.pt b.pt --attack fgsm pgd mad random gaussian adaptive none --json results/table.json
+    python eval.py a.pt --eps 0.05 0.1 0.15 0.2                # one row per eps: return and detection against eps
 
 Protocol (paper 5.4, 6.3): deterministic action (the policy mean), LSTM state reset at each episode
-start, eps / p_attack / attack space from the checkpoint's training args unless given, fixed evaluation
-seeds distinct from training seeds. Detection is logged, never used to change actions.
+start, eps / p_attack / attack space from the checkpoint's training args unless given. Detection is
+logged, never used to change actions. Episode k is reset with seed --seed + k and draws its attack mask
+and noise from generators seeded with the same number, and the agent steps each episode alone (a batch
+of one: batched matmuls round differently with the batch size), so an episode's numbers depend on
+nothing but its index: not on --num-envs, nor on which episode ends first. The episode set is always
+indices 0..N-1. The detector's threshold: logit 0 (P = 0.5, the paper's) for accuracy, precision, recall;
+`calibrated` is the threshold that flags --calibration-fpr of the steps of clean episodes from a separate
+seed range (--calibration-seed), deployable because it never sees the test episodes; `oracle_*` are
+TPR at 1%/5% FPR with the threshold picked on the test episodes themselves (an upper bound).
 
 Each checkpoint is rebuilt by its own script's `load_agent` (dispatch on the recorded algo). The agent
-eval drives has: normalize(obs_raw), zero_state(n), step_lstm(obs_norm, state, episode_start) ->
-(features, state), get_value(features), action_dist(features), and, if it has a detector,
-detect(prev_features, obs_norm) -> (obs_pred, residual, logit).
+eval drives must have:
+    obs_dim, obs_var (the normalizer's running variance, (obs_dim,)), normalize(obs_raw) -> obs_norm,
+    zero_state(n) -> state, step_lstm(obs_norm, state, episode_start) -> (features, state),
+    get_value(features) -> (n,), action_dist(features) -> a torch Distribution whose .mean is the action,
+and, if it has a detector, detect(prev_features, obs_norm) -> (obs_pred, residual, logit).
+A feed-forward agent gives a state it ignores. The checkpoint must record algo, env_id and args.
 """
 import importlib
 import json
@@ -26,32 +37,43 @@ import torch
 import tyro
 
 # algo recorded in a checkpoint -> the script that defines its Agent and load_agent
-SCRIPTS = {"trident_ppo_lstm": "trident_ppo_lstm", "ff_ablation": "ff_ablation", "nodetect_ablation": "nodetect_ablation"}
-ATTACKS = ("fgsm", "pgd", "mad", "random", "gaussian", "none")
+SCRIPTS = {"trident_ppo_lstm": "trident_ppo_lstm", "ff_ablation": "ff_ablation", "nodetect_ablation": "nodetect_ablation",
+           "sb3_baseline": "sb3_baseline"}
+ATTACKS = ("fgsm", "pgd", "mad", "random", "gaussian", "adaptive", "none")
 
 
 @dataclass
 class Args:
     checkpoints: tyro.conf.Positional[List[str]] = field(default_factory=list)
     """checkpoint files"""
-    attack: List[Literal["fgsm", "pgd", "mad", "random", "gaussian", "none"]] = field(default_factory=lambda: ["fgsm", "none"])
-    """attacks to evaluate, one row each (fgsm: the training attack; none: clean)"""
-    episodes: int = 100
-    """episodes per (checkpoint, attack)"""
-    eps: Optional[float] = None
-    """attack bound (default: the checkpoint's training eps)"""
+    attack: List[Literal["fgsm", "pgd", "mad", "random", "gaussian", "adaptive", "none"]] = field(
+        default_factory=lambda: ["fgsm", "none"])
+    """attacks, one row each (fgsm: the training attack; adaptive: PGD that also keeps the detector quiet; none)"""
+    episodes: int = 200
+    """episodes per (checkpoint, attack, eps): the paper's 200"""
+    eps: Optional[List[float]] = None
+    """attack bound(s), one row each (default: the checkpoint's training eps)"""
     p_attack: Optional[float] = None
     """probability that a step is attacked (default: the checkpoint's training p_attack)"""
     attack_space: Optional[Literal["raw", "normalized"]] = None
-    """units of eps (default: the checkpoint's training attack space)"""
+    """units of eps and --noise-std (default: the checkpoint's training attack space)"""
     attack_steps: int = 10
-    """k, the number of steps of pgd and mad (step size eps/k)"""
+    """k, the number of steps of pgd, mad and adaptive (step size eps/k)"""
+    kappa: float = 1.0
+    """adaptive: weight of the detector penalty, maximise -V - kappa * max(0, logit - calibrated threshold)"""
     noise_std: Optional[float] = None
-    """std of the gaussian sensor noise (default eps/2; clipped to the eps ball; applied at every step, labelled clean)"""
-    num_envs: int = 20
-    """episodes run side by side in one vector env"""
+    """gaussian sensor noise std, in the units of eps (--attack-space; default eps/2), clipped to the eps ball,
+    at every step, labelled clean"""
+    calibration_episodes: int = 20
+    """clean episodes (seeds --calibration-seed + k) that set the calibrated threshold; 0: no calibration"""
+    calibration_fpr: float = 0.01
+    """false-positive rate the calibrated threshold gives on the calibration episodes"""
+    num_envs: int = 8
+    """episodes stepped side by side (each is computed alone, so no number depends on this)"""
     seed: int = 1_000_000
-    """evaluation seed; env i is reset with seed + i (training seeds are small integers)"""
+    """episode k is seeded with seed + k (training seeds are small integers)"""
+    calibration_seed: int = 2_000_000
+    """calibration episode k is seeded with calibration_seed + k"""
     threads: int = 1
     """torch intra-op threads"""
     json: Optional[str] = None
@@ -78,6 +100,9 @@ def load(path):
     algo = checkpoint["algo"]
     if algo not in SCRIPTS:
         fail(f"{path}: unknown algo {algo!r} (known: {', '.join(SCRIPTS)})")
+    for key in ("env_id", "args"):
+        if key not in checkpoint:
+            fail(f"{path}: the checkpoint records no {key!r}")
     try:
         module = importlib.import_module(SCRIPTS[algo])
     except ModuleNotFoundError:
@@ -86,55 +111,75 @@ def load(path):
         agent, checkpoint = module.load_agent(path)
     except Exception as e:
         fail(f"{path}: cannot rebuild the {algo} agent ({type(e).__name__}: {str(e).splitlines()[0][:120]})")
+    import gymnasium as gym
+
+    try:
+        env = gym.make(checkpoint["env_id"])
+    except Exception as e:
+        fail(f"{path}: env {checkpoint['env_id']!r} cannot be made ({type(e).__name__})")
+    obs_shape = env.observation_space.shape
+    env.close()
+    if obs_shape != (agent.obs_dim,):
+        fail(f"{path}: the agent takes {agent.obs_dim} observation dims, {checkpoint['env_id']} gives {obs_shape}")
     return agent, checkpoint
 
 
-# ---- attacks: each returns obs_raw + delta with |delta_i| <= radius_i, on the envs in mask only ----
+# ---- attacks: each returns obs_raw + delta with |delta_i| <= radius_i, for one env (a batch of one) ----
 # radius is eps per dimension (raw space) or eps * sqrt(Var[s]) (normalized space). The LSTM state is
 # read, never advanced.
 
 
-def _value(agent, obs_raw, state, start):
-    return agent.get_value(agent.step_lstm(agent.normalize(obs_raw), state, start)[0])
+def _features(agent, obs_raw, state, start):
+    return agent.step_lstm(agent.normalize(obs_raw), state, start)[0]
 
 
 def _grad(objective, obs):
     return torch.autograd.grad(objective.sum(), obs)[0]
 
 
-def attack_observation(kind, agent, obs_raw, state, start, radius, mask, steps=10, noise_std=None, generator=None):
-    """Alg. 1 l.7-8 (fgsm) and the extra attacks of eval. obs_raw (B, obs_dim), mask (B,) bool."""
-    if kind == "none" or not mask.any():
+def attack_observation(kind, agent, obs_raw, state, start, radius, steps=10, noise_std=None, generator=None,
+                       prev_features=None, threshold=0.0, kappa=1.0):
+    """Alg. 1 l.7-8 (fgsm) and eval's other attacks on obs_raw (1, obs_dim). noise_std is in raw units (per
+    dimension). adaptive needs prev_features (Phi_{t-1}, None at an episode's first step) and the logit
+    threshold it must stay under."""
+    if kind == "none":
         return obs_raw
-    idx = mask.nonzero().squeeze(1)
-    obs, st, sta = obs_raw[idx], (state[0][:, idx], state[1][:, idx]), start[idx]
     if kind == "random":
-        delta = (torch.rand(obs.shape, generator=generator) * 2 - 1) * radius
-    elif kind == "gaussian":
-        delta = torch.clamp(torch.randn(obs.shape, generator=generator) * noise_std, -radius, radius)
-    elif kind == "fgsm":
+        return obs_raw + (torch.rand(obs_raw.shape, generator=generator) * 2 - 1) * radius
+    if kind == "gaussian":
+        return obs_raw + torch.max(torch.min(torch.randn(obs_raw.shape, generator=generator) * noise_std, radius), -radius)
+    if kind == "fgsm":
         with torch.enable_grad():
-            x = obs.clone().requires_grad_(True)
-            delta = radius * _grad(-_value(agent, x, st, sta), x).sign()
-    elif kind in ("pgd", "mad"):
-        with torch.no_grad():
-            clean_dist = agent.action_dist(agent.step_lstm(agent.normalize(obs), st, sta)[0])
-        delta = (torch.rand(obs.shape, generator=generator) * 2 - 1) * radius  # random start in the ball
-        for _ in range(steps):
-            with torch.enable_grad():
-                x = (obs + delta).requires_grad_(True)
-                if kind == "pgd":  # lower V
-                    objective = -_value(agent, x, st, sta)
-                else:  # mad: push the action distribution away from the clean one
-                    adv_dist = agent.action_dist(agent.step_lstm(agent.normalize(x), st, sta)[0])
-                    objective = torch.distributions.kl_divergence(clean_dist, adv_dist).sum(-1)
-                grad = _grad(objective, x)
-            delta = torch.max(torch.min(delta + radius / steps * grad.sign(), radius), -radius)  # project back
-    else:
+            x = obs_raw.clone().requires_grad_(True)
+            return obs_raw + radius * _grad(-agent.get_value(_features(agent, x, state, start)), x).sign()
+    if kind not in ("pgd", "mad", "adaptive"):
         raise ValueError(f"unknown attack {kind!r}")
-    attacked = obs_raw.clone()
-    attacked[idx] = obs + delta
-    return attacked
+    with torch.no_grad():
+        clean_dist = agent.action_dist(_features(agent, obs_raw, state, start))
+    delta = (torch.rand(obs_raw.shape, generator=generator) * 2 - 1) * radius  # random start in the ball
+    watch_detector = kind == "adaptive" and prev_features is not None and hasattr(agent, "detect")
+    best, best_value = None, math.inf
+    for _ in range(steps):
+        with torch.enable_grad():
+            x = (obs_raw + delta).requires_grad_(True)
+            features = _features(agent, x, state, start)
+            if kind == "mad":  # push the action distribution away from the clean one
+                objective = torch.distributions.kl_divergence(clean_dist, agent.action_dist(features)).sum(-1)
+            else:  # lower V; adaptive: only while the detector's logit stays under its threshold
+                objective = -agent.get_value(features)
+                if watch_detector:
+                    logit = agent.detect(prev_features, agent.normalize(x))[2]
+                    objective = objective - kappa * torch.relu(logit - threshold)
+            grad = _grad(objective, x)
+        delta = torch.max(torch.min(delta + radius / steps * grad.sign(), radius), -radius)  # project back
+        if watch_detector:  # keep the iterate with the lowest V among those the detector does not flag
+            with torch.no_grad():
+                x = obs_raw + delta
+                value = agent.get_value(_features(agent, x, state, start)).item()
+                quiet = agent.detect(prev_features, agent.normalize(x))[2].item() <= threshold
+            if quiet and value < best_value:
+                best, best_value = delta, value
+    return obs_raw + (best if best is not None else delta)
 
 
 # ---- detection metrics ----
@@ -144,24 +189,28 @@ def _ratio(num, den):
     return num / den if den > 0 else None  # None: undefined (JSON null), never 0
 
 
-def detection_metrics(labels, scores, episode_starts=None, threshold=0.5):
-    """labels (n,) in {0, 1}, scores (n,) = P(attacked), over the steps where the detector is defined.
-    episode_starts (n,) marks each episode's first scored step (for the delay). Undefined -> None."""
+def detection_metrics(labels, logits, episode_starts=None, threshold=0.0, calibrated_threshold=None):
+    """labels (n,) in {0, 1}, logits (n,) of P(attacked), over the steps where the detector is defined.
+    episode_starts (n,) marks each episode's first scored step (for the delay). Undefined -> None.
+    Logits, not probabilities, are ranked: float32 sigmoid is exactly 1 above a logit of ~17."""
     from sklearn.metrics import roc_auc_score, roc_curve
 
-    labels, scores = np.asarray(labels, dtype=np.int64), np.asarray(scores, dtype=np.float64)
-    flags = scores > threshold
+    labels, logits = np.asarray(labels, dtype=np.int64), np.asarray(logits, dtype=np.float64)
+    flags = logits > threshold
     tp, fp = int(np.sum(flags & (labels == 1))), int(np.sum(flags & (labels == 0)))
     tn, fn = int(np.sum(~flags & (labels == 0))), int(np.sum(~flags & (labels == 1)))
-    precision, recall = _ratio(tp, tp + fp), _ratio(tp, tp + fn)
-    f1 = None if precision is None or recall is None else (0.0 if precision + recall == 0 else 2 * precision * recall / (precision + recall))
     both = tp + fn > 0 and fp + tn > 0
-    auc = float(roc_auc_score(labels, scores)) if both else None
-    tpr_at = {}
+    oracle = {}
     if both:
-        fpr_curve, tpr_curve, _ = roc_curve(labels, scores)
+        fpr_curve, tpr_curve, _ = roc_curve(labels, logits)
         for target in (0.01, 0.05):
-            tpr_at[target] = float(tpr_curve[fpr_curve <= target].max())
+            oracle[target] = float(tpr_curve[fpr_curve <= target].max())
+    calibrated = None
+    if calibrated_threshold is not None:
+        cal_flags = logits > calibrated_threshold
+        cal_tp, cal_fp = int(np.sum(cal_flags & (labels == 1))), int(np.sum(cal_flags & (labels == 0)))
+        calibrated = {"threshold": float(calibrated_threshold), "recall": _ratio(cal_tp, tp + fn),
+                      "false_positive_rate": _ratio(cal_fp, fp + tn), "precision": _ratio(cal_tp, cal_tp + cal_fp)}
     # detection delay: for each run of consecutive attacked steps, steps from its first to its first flag
     delays, missed = [], 0
     starts = np.zeros(len(labels), bool) if episode_starts is None else np.asarray(episode_starts, bool)
@@ -180,91 +229,116 @@ def detection_metrics(labels, scores, episode_starts=None, threshold=0.5):
         else:
             t += 1
     return {
-        "steps": int(len(labels)), "attacked_steps": tp + fn, "tp": tp, "fp": fp, "tn": tn, "fn": fn,
-        "accuracy": _ratio(tp + tn, len(labels)), "precision": precision, "recall": recall, "f1": f1,
-        "false_positive_rate": _ratio(fp, fp + tn), "roc_auc": auc,
-        "tpr_at_1pct_fpr": tpr_at.get(0.01), "tpr_at_5pct_fpr": tpr_at.get(0.05),
+        "steps": int(len(labels)), "attacked_steps": tp + fn, "threshold": float(threshold),
+        "tp": tp, "fp": fp, "tn": tn, "fn": fn,
+        "accuracy": _ratio(tp + tn, len(labels)), "precision": _ratio(tp, tp + fp), "recall": _ratio(tp, tp + fn),
+        "f1": _ratio(2 * tp, 2 * tp + fp + fn), "false_positive_rate": _ratio(fp, fp + tn),
+        "roc_auc": float(roc_auc_score(labels, logits)) if both else None,
+        "oracle_tpr_at_1pct_fpr": oracle.get(0.01), "oracle_tpr_at_5pct_fpr": oracle.get(0.05),
+        "calibrated": calibrated,
         "attack_runs": len(delays) + missed, "mean_detection_delay": float(np.mean(delays)) if delays else None,
         "missed_attack_runs": missed,
     }
 
 
-# ---- one (checkpoint, attack) evaluation ----
+# ---- episodes ----
 
 
-def evaluate(agent, env_id, kind, episodes, eps, p_attack, attack_space, steps, noise_std, num_envs, seed, progress=True):
+def attack_scale(agent, eps, noise_std, attack_space):
+    """The eps ball's radius and the gaussian noise's std per raw dimension: eps and noise_std are both in the
+    units of the attack space (raw, or running-normalized: times sqrt(Var[s]))."""
+    unit = torch.sqrt(agent.obs_var + 1e-8) if attack_space == "normalized" else torch.ones(agent.obs_dim)
+    return eps * unit, None if noise_std is None else noise_std * unit
+
+
+def run_episodes(agent, env_id, kind, episodes, seed, eps, p_attack, attack_space, steps=10, noise_std=None,
+                 num_envs=8, threshold=0.0, kappa=1.0, progress=True):
+    """Episodes 0..episodes-1, episode k seeded with seed + k. Returns per episode (in index order) its return,
+    length and, where the agent has a detector, the per-step labels, logits and starts."""
     import gymnasium as gym
     from tqdm import tqdm
 
-    num_envs = min(num_envs, episodes)
-    envs = gym.vector.SyncVectorEnv(
-        [lambda: gym.wrappers.RecordEpisodeStatistics(gym.make(env_id)) for _ in range(num_envs)],
-        autoreset_mode=gym.vector.AutoresetMode.SAME_STEP,
-    )
-    low, high = envs.single_action_space.low, envs.single_action_space.high
-    has_detector = hasattr(agent, "detect")
-    rng = np.random.default_rng(seed)
-    generator = torch.Generator().manual_seed(seed)
-    if attack_space == "normalized":
-        radius = eps * torch.sqrt(agent.obs_var + 1e-8)
-    else:
-        radius = torch.full((agent.obs_dim,), float(eps))
+    radius, noise = attack_scale(agent, eps, noise_std, attack_space)
     p = 1.0 if kind == "gaussian" else p_attack  # sensor noise is always there, and it is not an attack
+    has_detector = hasattr(agent, "detect")
+    envs = [gym.make(env_id) for _ in range(min(num_envs, episodes))]
+    low, high = envs[0].action_space.low, envs[0].action_space.high
+    results, slots, next_episode = [None] * episodes, [None] * len(envs), 0
+    bar = tqdm(total=episodes, desc=f"{kind:>8} eps {eps:g}", disable=not progress, leave=False)
 
-    obs_np, _ = envs.reset(seed=[seed + i for i in range(num_envs)])
-    obs = torch.as_tensor(obs_np, dtype=torch.float32)
-    start = torch.ones(num_envs)
-    state = agent.zero_state(num_envs)
-    prev_features = None
-    returns, lengths = [], []
-    per_env = [dict(labels=[], scores=[], starts=[]) for _ in range(num_envs)]
-    episode_logs = []
-    bar = tqdm(total=episodes, desc=f"{kind:>8}", disable=not progress, leave=False)
-    started = time.time()
+    def begin(e):
+        nonlocal next_episode
+        if next_episode >= episodes:
+            slots[e] = None
+            return
+        k, next_episode = next_episode, next_episode + 1
+        obs, _ = envs[e].reset(seed=seed + k)
+        slots[e] = dict(k=k, obs=torch.as_tensor(obs, dtype=torch.float32)[None], state=agent.zero_state(1),
+                        start=torch.ones(1), prev=None, mask_rng=np.random.default_rng(seed + k),
+                        generator=torch.Generator().manual_seed(seed + k), ret=0.0, length=0,
+                        labels=[], logits=[], starts=[])
+
+    for e in range(len(envs)):
+        begin(e)
     with torch.no_grad():
-        while len(returns) < episodes:
-            mask = torch.from_numpy(rng.random(num_envs) < p) if kind != "none" else torch.zeros(num_envs, dtype=torch.bool)
-            obs_seen = attack_observation(kind, agent, obs, state, start, radius, mask, steps, noise_std, generator)
-            obs_norm = agent.normalize(obs_seen)
-            if has_detector and prev_features is not None:
-                _, _, logit = agent.detect(prev_features, obs_norm)
-                score = torch.sigmoid(logit)
-                label = mask & (kind != "gaussian")
-                for e in range(num_envs):
-                    if not start[e]:  # no Phi_{t-1} at an episode's first step
-                        log = per_env[e]
-                        log["starts"].append(len(log["labels"]) == 0)
-                        log["labels"].append(int(label[e]))
-                        log["scores"].append(float(score[e]))
-            features, state = agent.step_lstm(obs_norm, state, start)
-            action = agent.action_dist(features).mean  # deterministic: the policy mean
-            prev_features = features
-            obs_np, _, terminations, truncations, infos = envs.step(np.clip(action.numpy(), low, high))
-            obs = torch.as_tensor(obs_np, dtype=torch.float32)
-            done = np.logical_or(terminations, truncations)
-            start = torch.as_tensor(done, dtype=torch.float32)
-            for e in np.nonzero(done)[0]:
-                if len(returns) < episodes:
-                    returns.append(float(infos["final_info"]["episode"]["r"][e]))
-                    lengths.append(int(infos["final_info"]["episode"]["l"][e]))
-                    episode_logs.append(per_env[e])
+        while any(slots):
+            for e, s in enumerate(slots):
+                if s is None:
+                    continue
+                attacked = kind != "none" and s["mask_rng"].random() < p
+                obs_seen = s["obs"]
+                if attacked:
+                    obs_seen = attack_observation(kind, agent, s["obs"], s["state"], s["start"], radius, steps, noise,
+                                                  s["generator"], s["prev"], threshold, kappa)
+                obs_norm = agent.normalize(obs_seen)
+                if has_detector and s["prev"] is not None:  # no Phi_{t-1} at an episode's first step
+                    s["starts"].append(len(s["labels"]) == 0)
+                    s["labels"].append(int(attacked and kind != "gaussian"))
+                    s["logits"].append(float(agent.detect(s["prev"], obs_norm)[2]))
+                features, s["state"] = agent.step_lstm(obs_norm, s["state"], s["start"])
+                action = agent.action_dist(features).mean  # deterministic: the policy mean
+                s["prev"], s["start"] = features, torch.zeros(1)
+                obs, reward, terminated, truncated, _ = envs[e].step(np.clip(action[0].numpy(), low, high))
+                s["obs"], s["ret"], s["length"] = torch.as_tensor(obs, dtype=torch.float32)[None], s["ret"] + reward, \
+                    s["length"] + 1
+                if terminated or truncated:
+                    results[s["k"]] = {key: s[key] for key in ("ret", "length", "labels", "logits", "starts")}
                     bar.update(1)
-                per_env[e] = dict(labels=[], scores=[], starts=[])
+                    begin(e)
     bar.close()
-    envs.close()
-    seconds = time.time() - started
-    returns_np = np.array(returns)
+    for env in envs:
+        env.close()
+    return results
+
+
+def calibrate(agent, env_id, episodes, seed, fpr, num_envs, progress=True):
+    """The logit threshold that flags a fraction fpr of the clean steps of episodes seed + 0..episodes-1."""
+    runs = run_episodes(agent, env_id, "none", episodes, seed, 0.0, 0.0, "raw", num_envs=num_envs, progress=progress)
+    clean_logits = np.concatenate([r["logits"] for r in runs])
+    return float(np.quantile(clean_logits, 1.0 - fpr, method="higher"))
+
+
+def evaluate(agent, env_id, kind, episodes, eps, p_attack, attack_space, steps=10, noise_std=None, num_envs=8,
+             seed=1_000_000, calibrated_threshold=None, kappa=1.0, progress=True):
+    """One (checkpoint, attack, eps) row: returns and detection metrics. noise_std in the units of eps."""
+    started = time.time()
+    threshold = 0.0 if calibrated_threshold is None else calibrated_threshold  # the one adaptive must stay under
+    runs = run_episodes(agent, env_id, kind, episodes, seed, eps, p_attack, attack_space, steps, noise_std, num_envs,
+                        threshold, kappa, progress)
+    returns = np.array([r["ret"] for r in runs])
     result = {
-        "attack": kind, "eps": eps, "p_attack": p, "attack_space": attack_space,
-        "attack_steps": steps if kind in ("pgd", "mad") else None, "noise_std": noise_std if kind == "gaussian" else None,
-        "episodes": episodes, "seed": seed, "seconds": seconds,
-        "mean": float(returns_np.mean()), "std": float(returns_np.std()),
-        "best": float(returns_np.max()), "worst": float(returns_np.min()),
-        "returns": returns, "lengths": lengths, "detection": None,
+        "attack": kind, "eps": eps, "p_attack": 1.0 if kind == "gaussian" else p_attack, "attack_space": attack_space,
+        "attack_steps": steps if kind in ("pgd", "mad", "adaptive") else None,
+        "noise_std": noise_std if kind == "gaussian" else None, "kappa": kappa if kind == "adaptive" else None,
+        "episodes": episodes, "seed": seed, "seconds": time.time() - started,
+        "mean": float(returns.mean()), "std": float(returns.std()),
+        "best": float(returns.max()), "worst": float(returns.min()),
+        "returns": [float(r) for r in returns], "lengths": [r["length"] for r in runs], "detection": None,
     }
-    if has_detector:
-        cat = lambda key: np.concatenate([np.asarray(log[key]) for log in episode_logs]) if episode_logs else np.zeros(0)
-        result["detection"] = detection_metrics(cat("labels"), cat("scores"), cat("starts"))
+    if hasattr(agent, "detect"):
+        cat = lambda key: np.concatenate([np.asarray(r[key], dtype=float) for r in runs])  # noqa: E731
+        result["detection"] = detection_metrics(cat("labels"), cat("logits"), cat("starts"),
+                                                calibrated_threshold=calibrated_threshold)
     return result
 
 
@@ -276,53 +350,68 @@ def fmt(x, pct=False):
 
 def print_tables(report):
     rows = [(c["path"], r) for c in report["checkpoints"] for r in c["results"]]
-    print("\n| checkpoint | setting | mean ± std | best | worst | detection acc. |")
-    print("| --- | --- | --- | --- | --- | --- |")
+    print("\n| checkpoint | setting | eps | mean ± std | best | worst | detection acc. |")
+    print("| --- | --- | --- | --- | --- | --- | --- |")
     for path, r in rows:
         setting = "Clean" if r["attack"] == "none" else f"Attacked ({r['attack']})"
         acc = fmt(r["detection"]["accuracy"], True) if r["detection"] else "-"
-        print(f"| {path} | {setting} | {r['mean']:.2f} ± {r['std']:.2f} | {r['best']:.2f} | {r['worst']:.2f} | {acc} |")
+        print(f"| {path} | {setting} | {r['eps']:g} | {r['mean']:.2f} ± {r['std']:.2f} | {r['best']:.2f} | "
+              f"{r['worst']:.2f} | {acc} |")
     if any(r["detection"] for _, r in rows):
-        print("\n| checkpoint | setting | precision | recall | F1 | FPR | ROC-AUC | TPR@1%FPR | TPR@5%FPR | delay (steps) | missed runs |")
-        print("| --- | --- | --- | --- | --- | --- | --- | --- | --- | --- | --- |")
+        print("\n| checkpoint | attack | eps | precision | recall | F1 | FPR | ROC-AUC | calibrated recall | calibrated FPR "
+              "| oracle TPR@1%FPR | oracle TPR@5%FPR | delay (steps) | missed runs |")
+        print("| --- |" + " --- |" * 13)
         for path, r in rows:
             d = r["detection"]
             if d:
-                print(f"| {path} | {r['attack']} | {fmt(d['precision'], True)} | {fmt(d['recall'], True)} | {fmt(d['f1'], True)} | "
-                      f"{fmt(d['false_positive_rate'], True)} | {fmt(d['roc_auc'])} | {fmt(d['tpr_at_1pct_fpr'], True)} | "
-                      f"{fmt(d['tpr_at_5pct_fpr'], True)} | {fmt(d['mean_detection_delay'])} | {d['missed_attack_runs']}/{d['attack_runs']} |")
+                cal = d["calibrated"] or {}
+                print(f"| {path} | {r['attack']} | {r['eps']:g} | {fmt(d['precision'], True)} | {fmt(d['recall'], True)} | "
+                      f"{fmt(d['f1'], True)} | {fmt(d['false_positive_rate'], True)} | {fmt(d['roc_auc'])} | "
+                      f"{fmt(cal.get('recall'), True)} | {fmt(cal.get('false_positive_rate'), True)} | "
+                      f"{fmt(d['oracle_tpr_at_1pct_fpr'], True)} | {fmt(d['oracle_tpr_at_5pct_fpr'], True)} | "
+                      f"{fmt(d['mean_detection_delay'])} | {d['missed_attack_runs']}/{d['attack_runs']} |")
 
 
 def main(args):
     if not args.checkpoints:
         fail("give at least one checkpoint file")
-    if args.episodes < 1 or args.num_envs < 1 or args.attack_steps < 1 or args.threads < 1:
-        fail("--episodes, --num-envs, --attack-steps and --threads must be >= 1")
-    if args.eps is not None and not (math.isfinite(args.eps) and args.eps >= 0):
-        fail(f"--eps must be a finite number >= 0, got {args.eps}")
+    if min(args.episodes, args.num_envs, args.attack_steps, args.threads) < 1 or args.calibration_episodes < 0:
+        fail("--episodes, --num-envs, --attack-steps and --threads must be >= 1, --calibration-episodes >= 0")
+    for eps in args.eps or []:
+        if not (math.isfinite(eps) and eps >= 0):
+            fail(f"--eps must be finite numbers >= 0, got {eps}")
     if args.p_attack is not None and not 0 <= args.p_attack <= 1:
         fail(f"--p-attack must be in [0, 1], got {args.p_attack}")
     if args.noise_std is not None and not (math.isfinite(args.noise_std) and args.noise_std >= 0):
-        fail(f"--noise-std must be >= 0, got {args.noise_std}")
+        fail(f"--noise-std must be a finite number >= 0, got {args.noise_std}")
+    if not (math.isfinite(args.kappa) and args.kappa >= 0) or not 0 < args.calibration_fpr < 1:
+        fail("--kappa must be a finite number >= 0 and --calibration-fpr in (0, 1)")
     torch.set_num_threads(args.threads)
     torch.distributions.Distribution.set_default_validate_args(False)
     loaded = [(path, *load(path)) for path in args.checkpoints]  # every file checked before any episode runs
     report = {"eval_args": asdict(args), "checkpoints": []}
     for path, agent, checkpoint in loaded:
-        train = checkpoint.get("args", {})
-        eps = args.eps if args.eps is not None else train.get("eps", 0.15)
+        train = checkpoint["args"]
         p_attack = args.p_attack if args.p_attack is not None else train.get("p_attack", 0.3)
         space = args.attack_space or train.get("attack_space", "raw")
-        noise_std = args.noise_std if args.noise_std is not None else eps / 2
+        threshold = None
+        if hasattr(agent, "detect") and args.calibration_episodes > 0:
+            threshold = calibrate(agent, checkpoint["env_id"], args.calibration_episodes, args.calibration_seed,
+                                  args.calibration_fpr, args.num_envs, args.progress)
+            print(f"{path}: calibrated threshold logit {threshold:.3f} ({100 * args.calibration_fpr:g}% FPR on "
+                  f"{args.calibration_episodes} clean episodes, seeds {args.calibration_seed}+)", flush=True)
         entry = {"path": path, "algo": checkpoint["algo"], "env_id": checkpoint["env_id"],
-                 "global_step": checkpoint.get("global_step"), "train_seed": train.get("seed"), "results": []}
-        for kind in args.attack:
-            r = evaluate(agent, checkpoint["env_id"], kind, args.episodes, eps, p_attack, space, args.attack_steps,
-                         noise_std, args.num_envs, args.seed, args.progress)
-            entry["results"].append(r)
-            acc = r["detection"]["accuracy"] if r["detection"] else None
-            print(f"{path} {kind}: return {r['mean']:.1f} ± {r['std']:.1f}, detection acc. {fmt(acc, True)}, "
-                  f"{r['episodes']} episodes in {r['seconds']:.0f} s", flush=True)
+                 "global_step": checkpoint.get("global_step"), "train_seed": train.get("seed"),
+                 "calibrated_threshold": threshold, "results": []}
+        for eps in args.eps or [train.get("eps", 0.15)]:
+            noise_std = args.noise_std if args.noise_std is not None else eps / 2
+            for kind in args.attack:
+                r = evaluate(agent, checkpoint["env_id"], kind, args.episodes, eps, p_attack, space, args.attack_steps,
+                             noise_std, args.num_envs, args.seed, threshold, args.kappa, args.progress)
+                entry["results"].append(r)
+                acc = r["detection"]["accuracy"] if r["detection"] else None
+                print(f"{path} {kind} eps {eps:g}: return {r['mean']:.1f} ± {r['std']:.1f}, detection acc. "
+                      f"{fmt(acc, True)}, {r['episodes']} episodes in {r['seconds']:.0f} s", flush=True)
         report["checkpoints"].append(entry)
     print_tables(report)
     if args.json:

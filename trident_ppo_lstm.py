@@ -406,7 +406,7 @@ if __name__ == "__main__":
     action_low, action_high = envs.single_action_space.low, envs.single_action_space.high
 
     agent = Agent(obs_dim, act_dim, args.hidden, args.log_std_init).to(device)  # Alg. 1 l.1
-    optimizer = torch.optim.Adam(agent.parameters(), lr=args.learning_rate, eps=1e-5)
+    optimizer = torch.optim.Adam(agent.parameters(), lr=args.learning_rate, eps=1e-5, fused=True)  # one kernel per step
     # The rollout step and the unroll the loop runs: the functions above, or accel/'s faster ones where they
     # give the same numbers on this agent (accel checks that now, and prints one line where it steps aside).
     step_fn, unroll_fn = rollout_step, Agent.unroll
@@ -578,7 +578,7 @@ if __name__ == "__main__":
 
                 optimizer.zero_grad()  # l.27
                 loss.backward()
-                nn.utils.clip_grad_norm_(agent.parameters(), args.max_grad_norm)
+                nn.utils.clip_grad_norm_(agent.parameters(), args.max_grad_norm, foreach=True)
                 optimizer.step()
 
             if args.target_kl is not None and approx_kl > args.target_kl:

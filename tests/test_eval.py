@@ -1,5 +1,6 @@
 import glob
 import json
+import os
 import subprocess
 import sys
 
@@ -8,7 +9,8 @@ import pytest
 import torch
 
 from conftest import script
-from eval import attack_observation, detection_metrics
+import eval as eval_py
+from eval import attack_observation, attack_scale, detection_metrics, run_episodes
 from trident_ppo_lstm import Agent, fgsm_attack
 
 OBS_DIM, ACT_DIM, B, EPS = 17, 6, 8, 0.15
@@ -18,38 +20,64 @@ OBS_DIM, ACT_DIM, B, EPS = 17, 6, 8, 0.15
 
 def test_detection_metrics_hand_computed():
     labels = [0, 0, 1, 1, 0, 1]
-    scores = [0.1, 0.6, 0.7, 0.4, 0.2, 0.9]  # flags: 0 1 1 0 0 1 -> tp 2, fp 1, tn 2, fn 1
-    m = detection_metrics(labels, scores)
+    logits = [-2.0, 0.4, 0.8, -0.4, -1.4, 2.2]  # flags (logit > 0): 0 1 1 0 0 1 -> tp 2, fp 1, tn 2, fn 1
+    m = detection_metrics(labels, logits)
     assert (m["tp"], m["fp"], m["tn"], m["fn"]) == (2, 1, 2, 1)
     assert m["accuracy"] == pytest.approx(4 / 6)
     assert m["precision"] == pytest.approx(2 / 3) and m["recall"] == pytest.approx(2 / 3) and m["f1"] == pytest.approx(2 / 3)
     assert m["false_positive_rate"] == pytest.approx(1 / 3)
     assert m["roc_auc"] == pytest.approx(8 / 9)  # 8 of the 9 (attacked, clean) pairs ranked right
-    assert m["tpr_at_1pct_fpr"] == pytest.approx(2 / 3) and m["tpr_at_5pct_fpr"] == pytest.approx(2 / 3)
+    assert m["oracle_tpr_at_1pct_fpr"] == pytest.approx(2 / 3) and m["oracle_tpr_at_5pct_fpr"] == pytest.approx(2 / 3)
     assert m["attack_runs"] == 2 and m["mean_detection_delay"] == 0 and m["missed_attack_runs"] == 0
 
 
 def test_detection_delay_counts_steps_to_the_first_flag_and_splits_runs_at_episode_starts():
     labels = [0, 1, 1, 1, 0, 1, 1, 1, 1]
-    scores = [0, 0, 0, 0.9, 0, 0, 0, 0, 0.9]
+    logits = [-5, -5, -5, 3, -5, -5, -5, -5, 3]
     starts = [1, 0, 0, 0, 0, 0, 1, 0, 0]  # a new episode begins at index 6, inside the second run
-    m = detection_metrics(labels, scores, starts)
+    m = detection_metrics(labels, logits, starts)
     # runs: [1..3] flagged after 2 steps; [5] never flagged; [6..8] flagged after 2 steps
     assert m["attack_runs"] == 3 and m["missed_attack_runs"] == 1
     assert m["mean_detection_delay"] == pytest.approx(2.0)
 
 
 def test_detection_metrics_undefined_cases_are_none_not_zero():
-    clean_quiet = detection_metrics([0, 0, 0], [0.1, 0.2, 0.3])  # clean run, never fires
+    clean_quiet = detection_metrics([0, 0, 0], [-2.0, -1.0, -0.5])  # clean run, never fires
     assert clean_quiet["accuracy"] == 1.0 and clean_quiet["false_positive_rate"] == 0.0
-    for key in ("precision", "recall", "f1", "roc_auc", "tpr_at_1pct_fpr", "tpr_at_5pct_fpr", "mean_detection_delay"):
+    for key in ("precision", "recall", "f1", "roc_auc", "oracle_tpr_at_1pct_fpr", "oracle_tpr_at_5pct_fpr",
+                "mean_detection_delay"):
         assert clean_quiet[key] is None, key
-    clean_noisy = detection_metrics([0, 0], [0.9, 0.1])  # fires on clean steps: precision is 0, defined
+    clean_noisy = detection_metrics([0, 0], [2.0, -2.0])  # fires on clean steps: precision is 0, defined
     assert clean_noisy["precision"] == 0.0 and clean_noisy["false_positive_rate"] == 0.5 and clean_noisy["recall"] is None
-    all_attacked = detection_metrics([1, 1], [0.9, 0.1])
+    all_attacked = detection_metrics([1, 1], [2.0, -2.0])
     assert all_attacked["false_positive_rate"] is None and all_attacked["roc_auc"] is None and all_attacked["recall"] == 0.5
     empty = detection_metrics([], [])
     assert empty["accuracy"] is None and empty["steps"] == 0
+
+
+def test_f1_is_zero_when_attacked_steps_go_unflagged():
+    m = detection_metrics([1, 1, 0], [-1.0, -2.0, -3.0])
+    assert m["precision"] is None and m["recall"] == 0.0 and m["f1"] == 0.0
+
+
+def test_confident_steps_do_not_tie_because_logits_are_ranked():
+    """float32 sigmoid is 1.0 for all three of 30, 25 and 20: ranked as probabilities, they would tie."""
+    assert torch.sigmoid(torch.tensor([30.0, 25.0, 20.0])).eq(1.0).all()
+    m = detection_metrics([1, 0, 1, 0], [30.0, 20.0, 25.0, -5.0])
+    assert m["roc_auc"] == 1.0 and m["oracle_tpr_at_1pct_fpr"] == 1.0
+
+
+def test_calibrated_threshold_is_scored_on_the_test_steps():
+    m = detection_metrics([0, 0, 0, 1, 1, 1], [-3.0, -1.0, 1.5, 0.5, 2.0, 3.0], calibrated_threshold=1.0)
+    assert m["calibrated"] == {"threshold": 1.0, "recall": pytest.approx(2 / 3), "false_positive_rate": pytest.approx(1 / 3),
+                               "precision": pytest.approx(2 / 3)}
+    assert m["recall"] == 1.0  # at logit 0
+
+
+def test_the_docstring_lists_the_agent_interface_eval_drives():
+    for name in ("obs_dim", "obs_var", "normalize", "zero_state", "step_lstm", "get_value", "action_dist", "detect"):
+        assert name in eval_py.__doc__, name
+    assert eval_py.Args().episodes == 200  # the paper's count
 
 
 # ---- attacks on a small agent ----
@@ -65,28 +93,63 @@ def inputs():
     return torch.randn(B, OBS_DIM), (torch.randn(1, B, 32), torch.randn(1, B, 32)), torch.zeros(B)
 
 
-@pytest.mark.parametrize("kind", ["fgsm", "pgd", "mad", "random", "gaussian", "none"])
+@pytest.mark.parametrize("kind", ["fgsm", "pgd", "mad", "random", "gaussian", "adaptive", "none"])
 @pytest.mark.parametrize("space", ["raw", "normalized"])
 def test_every_attack_stays_in_the_eps_ball(agent, kind, space):
+    radius, noise = attack_scale(agent, EPS, 1.0, space)
+    for row in range(B):
+        obs, state, start = one_row(row)
+        attacked = attack_observation(kind, agent, obs, state, start, radius, steps=5, noise_std=noise,
+                                      generator=torch.Generator().manual_seed(0), prev_features=torch.randn(1, 32))
+        assert torch.all((attacked - obs).abs() <= radius + 1e-6)
+        if space == "normalized":
+            assert torch.all((agent.normalize(attacked) - agent.normalize(obs)).abs() <= EPS + 1e-5)
+
+
+def one_row(row):
     obs, state, start = inputs()
-    radius = EPS * torch.sqrt(agent.obs_var + 1e-8) if space == "normalized" else torch.full((OBS_DIM,), EPS)
-    mask = torch.tensor([True, False] * (B // 2))
-    attacked = attack_observation(kind, agent, obs, state, start, radius, mask, steps=5, noise_std=1.0,
-                                  generator=torch.Generator().manual_seed(0))
-    delta = attacked - obs
-    assert torch.all(delta.abs() <= radius + 1e-6)
-    assert torch.all(delta[~mask] == 0)
-    if space == "normalized":
-        assert torch.all((agent.normalize(attacked) - agent.normalize(obs)).abs() <= EPS + 1e-5)
+    return obs[row : row + 1], (state[0][:, row : row + 1], state[1][:, row : row + 1]), start[row : row + 1]
+
+
+@pytest.mark.parametrize("space", ["raw", "normalized"])
+def test_gaussian_noise_std_is_in_the_units_of_eps(agent, space):
+    """--noise-std and eps share one unit: in normalized space the noise has that std after normalization."""
+    radius, noise = attack_scale(agent, 100.0, 0.5, space)  # a ball too wide to clip anything
+    obs = torch.zeros(1, OBS_DIM)
+    generator = torch.Generator().manual_seed(0)
+    draws = torch.cat([attack_observation("gaussian", agent, obs, None, None, radius, noise_std=noise, generator=generator)
+                       for _ in range(4000)])
+    seen = agent.normalize(draws) * torch.sqrt(agent.obs_var + 1e-8) if space == "raw" else agent.normalize(draws)
+    spread = (seen - seen.mean(0)).std(0)
+    torch.testing.assert_close(spread, torch.full((OBS_DIM,), 0.5), rtol=0.08, atol=0)
 
 
 def test_eval_fgsm_is_the_training_attack(agent):
     obs, state, start = inputs()
-    mask = torch.ones(B, dtype=torch.bool)
-    torch.testing.assert_close(
-        attack_observation("fgsm", agent, obs, state, start, torch.full((OBS_DIM,), EPS), mask),
-        fgsm_attack(agent, obs, state, start, EPS, mask),
-    )
+    for row in range(B):
+        o, st, sta = one_row(row)
+        torch.testing.assert_close(
+            attack_observation("fgsm", agent, o, st, sta, torch.full((OBS_DIM,), EPS)),
+            fgsm_attack(agent, obs, state, start, EPS, torch.ones(B, dtype=torch.bool))[row : row + 1],
+        )
+
+
+def test_adaptive_attack_lowers_the_value_and_stays_under_the_detector_threshold(agent):
+    radius = torch.full((OBS_DIM,), 0.5)
+    lowered = 0
+    for row in range(B):
+        obs, state, start = one_row(row)
+        prev = torch.randn(1, 32)
+        with torch.no_grad():
+            clean_logit = agent.detect(prev, agent.normalize(obs))[2].item()
+        threshold = clean_logit + 0.05  # a detector that flags almost any change in its logit
+        attacked = attack_observation("adaptive", agent, obs, state, start, radius, steps=20, prev_features=prev,
+                                      threshold=threshold, kappa=100.0, generator=torch.Generator().manual_seed(row))
+        with torch.no_grad():
+            logit = agent.detect(prev, agent.normalize(attacked))[2].item()
+        assert logit <= threshold + 1e-6
+        lowered += int(value(agent, attacked, state, start) < value(agent, obs, state, start))
+    assert lowered >= B - 1
 
 
 def value(agent, obs, state, start):
@@ -103,15 +166,17 @@ def policy_kl(agent, clean, attacked, state, start):
 
 def test_fgsm_and_pgd_lower_the_value_and_mad_raises_the_kl(agent):
     torch.nn.init.orthogonal_(agent.actor_mean[2].weight, 1.0)  # a fresh actor's output layer (std 0.01) barely moves
-    obs, state, start = inputs()
-    mask, radius = torch.ones(B, dtype=torch.bool), torch.full((OBS_DIM,), EPS)
-    v_clean = value(agent, obs, state, start)
-    for kind in ("fgsm", "pgd"):
-        attacked = attack_observation(kind, agent, obs, state, start, radius, mask, steps=10, generator=torch.Generator().manual_seed(0))
-        assert torch.all(value(agent, attacked, state, start) < v_clean), kind
-    mad = attack_observation("mad", agent, obs, state, start, radius, mask, steps=10, generator=torch.Generator().manual_seed(0))
-    rand = attack_observation("random", agent, obs, state, start, radius, mask, generator=torch.Generator().manual_seed(0))
-    assert torch.all(policy_kl(agent, obs, mad, state, start) > policy_kl(agent, obs, rand, state, start))
+    radius = torch.full((OBS_DIM,), EPS)
+    for row in range(B):
+        obs, state, start = one_row(row)
+        v_clean = value(agent, obs, state, start)
+        for kind in ("fgsm", "pgd"):
+            attacked = attack_observation(kind, agent, obs, state, start, radius, steps=10,
+                                          generator=torch.Generator().manual_seed(0))
+            assert torch.all(value(agent, attacked, state, start) < v_clean), kind
+        mad = attack_observation("mad", agent, obs, state, start, radius, steps=10, generator=torch.Generator().manual_seed(0))
+        rand = attack_observation("random", agent, obs, state, start, radius, generator=torch.Generator().manual_seed(0))
+        assert torch.all(policy_kl(agent, obs, mad, state, start) > policy_kl(agent, obs, rand, state, start))
 
 
 # ---- the CLI on a tiny real checkpoint ----
@@ -134,39 +199,87 @@ def tiny_checkpoint(tmp_path_factory):
 
 def test_eval_of_a_tiny_checkpoint_writes_every_field(tiny_checkpoint, tmp_path):
     out = tmp_path / "out" / "table.json"
-    result = run_eval([tiny_checkpoint, "--attack", "fgsm", "pgd", "mad", "random", "gaussian", "none", "--episodes", "2",
-                       "--num-envs", "2", "--attack-steps", "2", "--json", str(out), "--no-progress"], tmp_path)
+    attacks = ["fgsm", "pgd", "mad", "random", "gaussian", "adaptive", "none"]
+    result = run_eval([tiny_checkpoint, "--attack", *attacks, "--episodes", "2", "--num-envs", "2", "--attack-steps", "2",
+                       "--calibration-episodes", "1", "--json", str(out), "--no-progress"], tmp_path)
     assert result.returncode == 0, result.stderr
-    assert "| Attacked (fgsm) |" in result.stdout and "| Clean |" in result.stdout
+    assert "| Attacked (fgsm) | 0.15 |" in result.stdout and "| Clean | 0.15 |" in result.stdout
     report = json.loads(out.read_text())
     (entry,) = report["checkpoints"]
     assert entry["algo"] == "trident_ppo_lstm" and entry["global_step"] == 1024
-    assert [r["attack"] for r in entry["results"]] == ["fgsm", "pgd", "mad", "random", "gaussian", "none"]
+    assert isinstance(entry["calibrated_threshold"], float)
+    assert [r["attack"] for r in entry["results"]] == attacks
     for r in entry["results"]:
         assert len(r["returns"]) == 2 and r["lengths"] == [1000, 1000]
         assert r["eps"] == 0.15 and r["attack_space"] == "raw"
         assert r["mean"] == pytest.approx(np.mean(r["returns"])) and r["best"] == max(r["returns"])
         d = r["detection"]
-        assert set(d) >= {"accuracy", "precision", "recall", "f1", "false_positive_rate", "roc_auc", "tpr_at_1pct_fpr",
-                          "tpr_at_5pct_fpr", "mean_detection_delay", "missed_attack_runs"}
+        assert set(d) >= {"accuracy", "precision", "recall", "f1", "false_positive_rate", "roc_auc", "oracle_tpr_at_1pct_fpr",
+                          "oracle_tpr_at_5pct_fpr", "calibrated", "mean_detection_delay", "missed_attack_runs"}
         assert d["steps"] == 2 * 999  # an episode's first step has no Phi_{t-1}
+        assert d["calibrated"]["threshold"] == entry["calibrated_threshold"]
     clean = entry["results"][-1]["detection"]
     assert clean["attacked_steps"] == 0 and clean["recall"] is None and clean["roc_auc"] is None
-    gaussian = entry["results"][-2]
+    gaussian = entry["results"][-3]
     assert gaussian["p_attack"] == 1.0 and gaussian["detection"]["attacked_steps"] == 0  # noise is not an attack
     assert entry["results"][0]["detection"]["attacked_steps"] > 0
+    assert entry["results"][-2]["kappa"] == 1.0
+
+
+def test_each_eps_gets_its_own_row(tiny_checkpoint, tmp_path):
+    out = tmp_path / "eps.json"
+    result = run_eval([tiny_checkpoint, "--attack", "fgsm", "--eps", "0.05", "0.2", "--episodes", "1",
+                       "--calibration-episodes", "0", "--json", str(out), "--no-progress"], tmp_path)
+    assert result.returncode == 0, result.stderr
+    rows = json.loads(out.read_text())["checkpoints"][0]["results"]
+    assert [(r["attack"], r["eps"]) for r in rows] == [("fgsm", 0.05), ("fgsm", 0.2)]
+    assert rows[0]["detection"]["calibrated"] is None
+
+
+def test_episode_results_do_not_depend_on_the_number_of_envs(tiny_checkpoint, tmp_path):
+    """Episode k is seeded by its index and draws its masks and noise from its own generator."""
+    returns = {}
+    for num_envs in (1, 7):
+        out = tmp_path / f"n{num_envs}.json"
+        result = run_eval([tiny_checkpoint, "--attack", "none", "fgsm", "random", "--episodes", "3", "--num-envs",
+                           str(num_envs), "--calibration-episodes", "0", "--json", str(out), "--no-progress"], tmp_path)
+        assert result.returncode == 0, result.stderr
+        rows = json.loads(out.read_text())["checkpoints"][0]["results"]
+        returns[num_envs] = [(r["returns"], r["detection"]["tp"], r["detection"]["fp"]) for r in rows]
+    assert returns[1] == returns[7]
+    assert len(set(returns[1][1][0])) == 3  # three different episodes
+
+
+def test_the_episode_set_is_the_first_indices_whatever_ends_first():
+    """Hopper's episodes end at different steps: with 3 envs side by side, episode k is still the episode of
+    seed + k, the one a single env runs k-th."""
+    agent = Agent(11, 3, hidden=16)
+    together = run_episodes(agent, "Hopper-v5", "fgsm", 6, 77, 0.1, 0.5, "raw", num_envs=3, progress=False)
+    alone = run_episodes(agent, "Hopper-v5", "fgsm", 6, 77, 0.1, 0.5, "raw", num_envs=1, progress=False)
+    assert [r["ret"] for r in together] == [r["ret"] for r in alone]
+    assert len({r["length"] for r in alone}) > 1  # unequal lengths: the case that biased the old sample
+    first = run_episodes(agent, "Hopper-v5", "fgsm", 1, 77 + 4, 0.1, 0.5, "raw", num_envs=1, progress=False)
+    assert first[0]["ret"] == alone[4]["ret"]
+
+
+def edited_checkpoint(tiny_checkpoint, path, edit):
+    checkpoint = torch.load(tiny_checkpoint, weights_only=True)
+    edit(checkpoint)
+    torch.save(checkpoint, path)
 
 
 @pytest.mark.parametrize("make, message", [
-    (lambda p: None, "no such file"),
-    (lambda p: p.write_bytes(b"not a checkpoint"), "not a readable torch checkpoint"),
-    (lambda p: torch.save({"weights": torch.zeros(3)}, p), "not a checkpoint of this project"),
-    (lambda p: torch.save({"algo": "dqn"}, p), "unknown algo 'dqn'"),
-    (lambda p: torch.save({"algo": "ff_ablation"}, p), "needs ff_ablation.py, which is not in this project"),
+    (lambda p, t: None, "no such file"),
+    (lambda p, t: p.write_bytes(b"not a checkpoint"), "not a readable torch checkpoint"),
+    (lambda p, t: torch.save({"weights": torch.zeros(3)}, p), "not a checkpoint of this project"),
+    (lambda p, t: torch.save({"algo": "dqn"}, p), "unknown algo 'dqn'"),
+    (lambda p, t: edited_checkpoint(t, p, lambda c: c.pop("env_id")), "the checkpoint records no 'env_id'"),
+    (lambda p, t: edited_checkpoint(t, p, lambda c: c.update(env_id="Hopper-v5")),
+     "the agent takes 17 observation dims, Hopper-v5 gives (11,)"),
 ])
-def test_bad_checkpoint_exits_nonzero_with_one_line(tmp_path, make, message):
+def test_bad_checkpoint_exits_nonzero_with_one_line(tmp_path, tiny_checkpoint, make, message):
     path = tmp_path / "bad.pt"
-    make(path)
+    make(path, tiny_checkpoint)
     result = run_eval([str(path), "--episodes", "1", "--no-progress"], tmp_path)
     assert result.returncode != 0 and message in result.stderr
     assert "Traceback" not in result.stderr and len(result.stderr.strip().splitlines()) == 1
@@ -184,5 +297,14 @@ def test_an_agent_without_a_detector_is_evaluated_with_detection_left_empty():
 
     agent = NoDetector(Agent(OBS_DIM, ACT_DIM, hidden=16))
     result = evaluate(agent, "HalfCheetah-v5", "fgsm", episodes=1, eps=EPS, p_attack=0.3, attack_space="raw", steps=2,
-                      noise_std=None, num_envs=1, seed=5, progress=False)
+                      num_envs=1, seed=5, progress=False)
     assert result["detection"] is None and len(result["returns"]) == 1 and result["lengths"] == [1000]
+
+
+def test_a_checkpoint_whose_script_is_missing_gets_one_line(tmp_path, tiny_checkpoint, monkeypatch, capsys):
+    monkeypatch.setitem(eval_py.SCRIPTS, "ghost_algo", "no_such_script_here")
+    edited_checkpoint(tiny_checkpoint, tmp_path / "ghost.pt", lambda c: c.update(algo="ghost_algo"))
+    with pytest.raises(SystemExit) as exit_info:
+        eval_py.load(str(tmp_path / "ghost.pt"))
+    assert exit_info.value.code == 2
+    assert "algo 'ghost_algo' needs no_such_script_here.py, which is not in this project" in capsys.readouterr().err

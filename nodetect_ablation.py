@@ -1,0 +1,560 @@
+# TRIDENT without its detection head (paper 6.5.2): the recurrent PPO of trident_ppo_lstm.py, still trained
+# under the same FGSM observation attacks, with no predictor g_phi, no residual analyzer d_phi and no L_detect.
+# Paper: "TRIDENT: Integrating Predictive Residual Detection into Recurrent PPO for Adversarial
+# Robustness" (Gade et al.); the specification is Algorithm 1 in its Appendix A.2 ("Alg. 1 l.N" below).
+# A copy of trident_ppo_lstm.py changed only where the ablation differs: `diff` the two files to see it.
+import math
+import os
+import random
+import sys
+import time
+from dataclasses import asdict, dataclass
+from typing import Literal, Optional
+
+import gymnasium as gym
+import numpy as np
+import torch
+import torch.nn as nn
+import tyro
+from torch.distributions import Normal
+
+try:  # optional, beside this file: a faster rollout step and unroll that check themselves against the code below
+    import accel
+except ImportError:
+    accel = None
+
+ALGO = "nodetect_ablation"
+
+
+@dataclass
+class Args:
+    exp_name: str = ALGO
+    """the name of this experiment (part of the run name)"""
+    seed: int = 1
+    """seed of the experiment"""
+    torch_deterministic: bool = True
+    """if toggled, `torch.backends.cudnn.deterministic=True`"""
+    cuda: bool = False
+    """if toggled, run on CUDA when a GPU is present (off by default: see README, speed)"""
+    threads: int = 2
+    """torch intra-op threads (2 suits this project's 2-core machine; see README)"""
+    accel: Literal["auto", "off"] = "auto"
+    """auto: use accel/ (C rollout step, fused unroll) where it matches this script on this agent; off: never"""
+    track: bool = True
+    """write tensorboard events under runs/<run_name>"""
+    save_model: bool = True
+    """write the checkpoint runs/<run_name>/trident.pt"""
+    checkpoint_every: int = 10
+    """also write the checkpoint every N iterations (0: only at the end)"""
+
+    # Algorithm specific arguments
+    env_id: str = "HalfCheetah-v5"
+    """the id of the environment"""
+    total_timesteps: int = 1_000_000
+    """total environment steps of the experiment"""
+    learning_rate: float = 3e-4
+    """the learning rate of the optimizer (alpha)"""
+    anneal_lr: bool = True
+    """linearly anneal the learning rate to 0 (Alg. 1 l.30)"""
+    num_envs: int = 8
+    """the number of parallel game environments"""
+    num_steps: int = 256
+    """the number of steps to run in each environment per policy rollout (N_steps)"""
+    gamma: float = 0.99
+    """the discount factor gamma"""
+    gae_lambda: float = 0.95
+    """the lambda for the general advantage estimation (lambda_GAE)"""
+    num_minibatches: int = 4
+    """the number of mini-batches (each holds whole T_seq sequences)"""
+    update_epochs: int = 5
+    """the K epochs to update the policy"""
+    norm_adv: bool = True
+    """toggles advantages normalization (Alg. 1 l.16)"""
+    clip_coef: float = 0.2
+    """the surrogate clipping coefficient (epsilon_clip)"""
+    clip_vloss: bool = True
+    """toggles whether or not to use a clipped loss for the value function (Alg. 1 l.21)"""
+    ent_coef: float = 0.0
+    """coefficient of the entropy (c_2)"""
+    vf_coef: float = 0.5
+    """coefficient of the value function (c_1 = 0.5 * vf_coef, as in CleanRL)"""
+    max_grad_norm: float = 0.5
+    """the maximum norm for the gradient clipping (g_max)"""
+    target_kl: Optional[float] = None
+    """the target KL divergence threshold (early stop of the epochs)"""
+
+    # TRIDENT specific arguments
+    hidden: int = 256
+    """LSTM hidden size d_h (also the width of the actor and critic heads)"""
+    log_std_init: float = -1.0
+    """initial value of the state-independent action log-std"""
+    eps: float = 0.15
+    """FGSM bound epsilon_FGSM (raw observation units by default, see --attack-space)"""
+    p_attack: float = 0.3
+    """probability that an env is attacked at a step (Alg. 1 l.6)"""
+    attack_space: Literal["raw", "normalized"] = "raw"
+    """raw: eps in raw observation units (the paper); normalized: eps in running-normalized units (SA-PPO)"""
+    seq_len: int = 32
+    """TBPTT sequence length T_seq (must divide num_steps)"""
+    tbptt_init: Literal["stored", "zero"] = "stored"
+    """state each TBPTT sequence starts from: stored (the rollout's state at that step) or zero (Alg. 1 l.19)"""
+
+    # to be filled in runtime
+    batch_size: int = 0
+    """the batch size (computed in runtime)"""
+    minibatch_size: int = 0
+    """the mini-batch size in samples (computed in runtime)"""
+    num_iterations: int = 0
+    """the number of iterations (computed in runtime)"""
+
+
+def fail(message):
+    """Bad input: one line naming the problem, exit status 2, no traceback."""
+    print(f"{os.path.basename(sys.argv[0] or ALGO)}: error: {message}", file=sys.stderr)
+    sys.exit(2)
+
+
+def check_args(args):
+    if not (math.isfinite(args.eps) and args.eps >= 0):  # also refuses nan and inf
+        fail(f"--eps must be a finite number >= 0, got {args.eps}")
+    if not 0.0 <= args.p_attack <= 1.0:
+        fail(f"--p-attack must be in [0, 1], got {args.p_attack}")
+    for name in ("num_envs", "num_steps", "seq_len", "num_minibatches", "update_epochs", "hidden", "threads"):
+        if getattr(args, name) < 1:
+            fail(f"--{name.replace('_', '-')} must be >= 1, got {getattr(args, name)}")
+    if args.num_steps % args.seq_len != 0:
+        fail(f"--seq-len {args.seq_len} must divide --num-steps {args.num_steps}")
+    num_sequences = args.num_envs * args.num_steps // args.seq_len
+    if num_sequences % args.num_minibatches != 0:
+        fail(f"--num-minibatches {args.num_minibatches} must divide the {num_sequences} sequences "
+             f"(num_envs * num_steps / seq_len)")
+    if args.total_timesteps < args.num_envs * args.num_steps:
+        fail(f"--total-timesteps {args.total_timesteps} is less than one rollout ({args.num_envs * args.num_steps})")
+    if not (args.learning_rate > 0 and args.max_grad_norm > 0) or args.checkpoint_every < 0:
+        fail("--learning-rate and --max-grad-norm must be > 0, --checkpoint-every >= 0")
+    if not (0 <= args.gamma <= 1 and 0 <= args.gae_lambda <= 1):
+        fail("--gamma and --gae-lambda must be in [0, 1]")
+
+
+def check_env(env_id):
+    """Fail with one line on an unknown env id or spaces TRIDENT cannot handle."""
+    try:
+        env = gym.make(env_id)
+    except Exception as e:  # gymnasium raises several error types for a bad id
+        fail(f"--env-id {env_id!r} cannot be made: {e}")
+    obs_space, act_space = env.observation_space, env.action_space
+    env.close()
+    if not isinstance(act_space, gym.spaces.Box):
+        fail(f"--env-id {env_id}: action space {act_space} is not a Box (TRIDENT is for continuous control)")
+    if not isinstance(obs_space, gym.spaces.Box) or len(obs_space.shape) != 1:
+        fail(f"--env-id {env_id}: observation space {obs_space} is not a flat Box")
+
+
+def make_env(env_id):
+    def thunk():
+        return gym.make(env_id, disable_env_checker=True)  # checked once by check_env
+
+    return thunk
+
+
+def make_envs(env_id, num_envs, gamma):
+    """Same-step autoreset: the obs after a done is the new episode's first, the finished episode's last is
+    info["final_obs"] (gymnasium 1.x). No observation wrapper: normalization lives in the Agent (Alg. 1 note 1)."""
+    envs = gym.vector.SyncVectorEnv([make_env(env_id) for _ in range(num_envs)],
+                                    autoreset_mode=gym.vector.AutoresetMode.SAME_STEP)
+    envs = gym.wrappers.vector.RecordEpisodeStatistics(envs)  # raw returns, before reward scaling
+    envs = gym.wrappers.vector.NormalizeReward(envs, gamma=gamma)
+    return gym.wrappers.vector.ClipReward(envs, -10, 10)
+
+
+def layer_init(layer, std=np.sqrt(2), bias_const=0.0):
+    torch.nn.init.orthogonal_(layer.weight, std)
+    torch.nn.init.constant_(layer.bias, bias_const)
+    return layer
+
+
+class Agent(nn.Module):
+    """Shared LSTM backbone f_theta feeding actor and critic; no detector (the ablation).
+
+    Observations enter raw; the running normalization is part of the agent, so an attack on the raw
+    observation is differentiated through it and a checkpoint carries its statistics.
+    """
+
+    def __init__(self, obs_dim, act_dim, hidden=256, log_std_init=-1.0, clip_obs=10.0):
+        super().__init__()
+        self.obs_dim, self.act_dim, self.hidden, self.clip_obs = obs_dim, act_dim, hidden, clip_obs
+        # running mean/var of the clean raw observations (as gymnasium's NormalizeObservation)
+        self.register_buffer("obs_mean", torch.zeros(obs_dim))
+        self.register_buffer("obs_var", torch.ones(obs_dim))
+        self.register_buffer("obs_count", torch.tensor(1e-4))
+        self.lstm = nn.LSTM(obs_dim, hidden)  # f_theta
+        for name, param in self.lstm.named_parameters():
+            if "bias" in name:
+                nn.init.constant_(param, 0)
+            elif "weight" in name:
+                nn.init.orthogonal_(param, 1.0)
+        self.actor_mean = nn.Sequential(  # pi_theta: mean through tanh
+            layer_init(nn.Linear(hidden, hidden)), nn.Tanh(), layer_init(nn.Linear(hidden, act_dim), std=0.01),
+            nn.Tanh(),
+        )
+        self.actor_logstd = nn.Parameter(torch.full((1, act_dim), log_std_init))  # state-independent
+        self.critic = nn.Sequential(  # V_theta
+            layer_init(nn.Linear(hidden, hidden)), nn.Tanh(), layer_init(nn.Linear(hidden, 1), std=1.0),
+        )
+
+    def normalize(self, obs_raw):
+        return torch.clamp((obs_raw - self.obs_mean) / torch.sqrt(self.obs_var + 1e-8), -self.clip_obs, self.clip_obs)
+
+    @torch.no_grad()
+    def update_obs_rms(self, obs_raw):
+        """Merge a batch (batch, obs_dim) of clean observations into the running mean and variance."""
+        batch_mean, batch_var, batch_count = obs_raw.mean(0), obs_raw.var(0, correction=0), obs_raw.shape[0]
+        delta, count = batch_mean - self.obs_mean, self.obs_count
+        total = count + batch_count
+        sum_of_squares = self.obs_var * count + batch_var * batch_count + delta**2 * count * batch_count / total
+        self.obs_var.copy_(sum_of_squares / total)
+        self.obs_mean.add_(delta * batch_count / total)
+        self.obs_count.copy_(total)
+
+    def zero_state(self, batch):
+        return tuple(torch.zeros(1, batch, self.hidden, device=self.obs_mean.device) for _ in range(2))
+
+    def step_lstm(self, obs_norm, lstm_state, episode_start):
+        """One step for a batch of envs. obs_norm (B, obs_dim), episode_start (B,) in {0, 1}.
+        The state is zeroed where a new episode starts (Alg. 1 l.13). Returns Phi_t (B, d_h), (h, c)."""
+        keep = (1.0 - episode_start).view(1, -1, 1)
+        out, lstm_state = self.lstm(obs_norm.unsqueeze(0), (lstm_state[0] * keep, lstm_state[1] * keep))
+        return out[0], lstm_state
+
+    def unroll(self, obs_norm, starts, init_state):
+        """TBPTT unroll (Alg. 1 l.19) of whole sequences from init_state, resetting where starts[t] = 1.
+        obs_norm (T, B, obs_dim), starts (T, B), init_state (1, B, d_h) x 2. Returns Phi (T, B, d_h)."""
+        features, lstm_state = [], init_state
+        for t in range(obs_norm.shape[0]):
+            phi, lstm_state = self.step_lstm(obs_norm[t], lstm_state, starts[t])
+            features.append(phi)
+        return torch.stack(features)
+
+    def get_value(self, features):
+        return self.critic(features).squeeze(-1)
+
+    def action_dist(self, features):
+        mean = self.actor_mean(features)
+        return Normal(mean, self.actor_logstd.expand_as(mean).exp())
+
+
+def fgsm_attack(agent, obs_raw, lstm_state, episode_start, eps, attack_mask, attack_space="raw"):
+    """Alg. 1 l.6-9: FGSM on -V in raw observation space, one batched backward for every attacked env.
+
+    The gradient flows through the normalization and the LSTM from each env's current state; the
+    state is not advanced (the new state is thrown away). obs_raw (B, obs_dim), attack_mask (B,) bool.
+    Returns the observation the agent sees: s_raw + eps * sign(g) where attacked, s_raw elsewhere.
+    """
+    idx = attack_mask.nonzero().squeeze(1)
+    if len(idx) == 0 or eps == 0:
+        return obs_raw
+    obs = obs_raw[idx].clone().requires_grad_(True)
+    with torch.enable_grad():
+        state = (lstm_state[0][:, idx], lstm_state[1][:, idx])
+        features, _ = agent.step_lstm(agent.normalize(obs), state, episode_start[idx])
+        (grad,) = torch.autograd.grad(-agent.get_value(features).sum(), obs)  # envs independent: per-env grads
+    delta = eps * grad.sign()  # l.7's division by sqrt(Var[s]) is inside the chain rule; it changes no sign
+    if attack_space == "normalized":  # eps in normalized units: scale the step back to raw by sqrt(Var[s])
+        delta = delta * torch.sqrt(agent.obs_var + 1e-8)
+    attacked = obs_raw.clone()
+    attacked[idx] += delta
+    return attacked
+
+
+@torch.no_grad()
+def rollout_step(agent, obs_raw, lstm_state, episode_start, attack_mask, eps, attack_space):
+    """Alg. 1 l.5-10 for every env at once. Returns what the rollout stores: the normalized observation the
+    agent saw, the normalized clean one, Phi_t, the new state, a_t and y_t (this ablation keeps neither)."""
+    agent.update_obs_rms(obs_raw)  # statistics of clean observations only
+    obs_seen = fgsm_attack(agent, obs_raw, lstm_state, episode_start, eps, attack_mask, attack_space)  # l.6-9
+    obs_norm, clean_norm = agent.normalize(obs_seen), agent.normalize(obs_raw)
+    attacked = (obs_norm != clean_norm).any(1)  # y_t = 1 where the agent saw a perturbation, not where one was tried
+    features, lstm_state = agent.step_lstm(obs_norm, lstm_state, episode_start)  # l.10
+    action = agent.action_dist(features).sample()  # a_t ~ pi_theta_old(Phi_t)
+    return obs_norm, clean_norm, features, lstm_state, action, attacked
+
+
+def compute_gae(rewards, values, starts, next_value, next_start, gamma, gae_lambda):
+    """Alg. 1 l.16. rewards, values, starts: (num_steps, num_envs); starts[t] = 1 when obs[t] begins an
+    episode, so the episode ended at step t - 1. Truncated steps carry their bootstrap in the reward."""
+    num_steps = rewards.shape[0]
+    advantages = torch.zeros_like(rewards)
+    lastgaelam = 0
+    for t in reversed(range(num_steps)):
+        if t == num_steps - 1:
+            nextnonterminal, nextvalues = 1.0 - next_start, next_value
+        else:
+            nextnonterminal, nextvalues = 1.0 - starts[t + 1], values[t + 1]
+        delta = rewards[t] + gamma * nextvalues * nextnonterminal - values[t]
+        advantages[t] = lastgaelam = delta + gamma * gae_lambda * nextnonterminal * lastgaelam
+    return advantages, advantages + values
+
+
+def evaluate_sequences(agent, unroll, obs_norm, starts, actions, init_state):
+    """The update's forward over whole TBPTT sequences (T, B, ...): features, log-probs, entropy, values."""
+    features = unroll(agent, obs_norm, starts, init_state)
+    dist = agent.action_dist(features)
+    return features, dist.log_prob(actions).sum(-1), dist.entropy().sum(-1), agent.get_value(features)
+
+
+def save_checkpoint(path, agent, args, global_step, iteration):
+    """Atomic: write a temp file then rename, so a crash leaves the last good checkpoint."""
+    import mujoco
+
+    checkpoint = {
+        "algo": ALGO,
+        "args": asdict(args),
+        "state_dict": {k: v.cpu() for k, v in agent.state_dict().items()},
+        "obs_rms": {"mean": agent.obs_mean.cpu(), "var": agent.obs_var.cpu(), "count": agent.obs_count.cpu()},
+        "env_id": args.env_id,
+        "obs_dim": agent.obs_dim,
+        "act_dim": agent.act_dim,
+        "hidden": agent.hidden,
+        "clip_obs": agent.clip_obs,
+        "versions": {"torch": str(torch.__version__), "gymnasium": str(gym.__version__),
+                     "mujoco": str(mujoco.__version__), "numpy": str(np.__version__), "python": sys.version.split()[0]},
+        "global_step": global_step,
+        "iteration": iteration,
+    }
+    tmp = f"{path}.tmp"
+    torch.save(checkpoint, tmp)
+    os.replace(tmp, path)
+
+
+def load_agent(path):
+    """Rebuild an Agent from a checkpoint (data only: weights_only=True). Returns (agent, checkpoint)."""
+    checkpoint = torch.load(path, map_location="cpu", weights_only=True)
+    if not isinstance(checkpoint, dict) or checkpoint.get("algo") != ALGO:
+        raise ValueError(f"{path} is not a {ALGO} checkpoint")
+    clip_obs = checkpoint.get("clip_obs", 10.0)  # checkpoints from before clip_obs was saved used 10
+    log_std_init = checkpoint["args"]["log_std_init"]
+    agent = Agent(checkpoint["obs_dim"], checkpoint["act_dim"], checkpoint["hidden"], log_std_init, clip_obs)
+    agent.load_state_dict(checkpoint["state_dict"])
+    return agent.eval(), checkpoint
+
+
+if __name__ == "__main__":
+    args = tyro.cli(Args)
+    check_args(args)
+    check_env(args.env_id)
+    args.batch_size = args.num_envs * args.num_steps
+    num_sequences = args.batch_size // args.seq_len
+    sequences_per_minibatch = num_sequences // args.num_minibatches
+    args.minibatch_size = sequences_per_minibatch * args.seq_len
+    args.num_iterations = args.total_timesteps // args.batch_size
+    run_name = f"{args.env_id}__{args.exp_name}__{args.seed}__{int(time.time())}"
+    run_dir = os.path.join("runs", run_name)
+    if args.track or args.save_model:
+        os.makedirs(run_dir, exist_ok=True)
+    checkpoint_path = os.path.join(run_dir, "trident.pt")
+    writer = None
+    if args.track:
+        from torch.utils.tensorboard import SummaryWriter
+
+        writer = SummaryWriter(run_dir)
+        table = "\n".join(f"|{key}|{value}|" for key, value in vars(args).items())
+        writer.add_text("hyperparameters", f"|param|value|\n|-|-|\n{table}")
+
+    # TRY NOT TO MODIFY: seeding
+    random.seed(args.seed)
+    np.random.seed(args.seed)
+    torch.manual_seed(args.seed)
+    torch.backends.cudnn.deterministic = args.torch_deterministic
+    torch.set_num_threads(args.threads)
+    torch.distributions.Distribution.set_default_validate_args(False)  # per-step argument checks prove nothing here
+    attack_rng = np.random.default_rng(args.seed)
+    device = torch.device("cuda" if torch.cuda.is_available() and args.cuda else "cpu")
+
+    # env setup
+    envs = make_envs(args.env_id, args.num_envs, args.gamma)
+    obs_dim, act_dim = envs.single_observation_space.shape[0], envs.single_action_space.shape[0]
+    action_low, action_high = envs.single_action_space.low, envs.single_action_space.high
+
+    agent = Agent(obs_dim, act_dim, args.hidden, args.log_std_init).to(device)  # Alg. 1 l.1
+    optimizer = torch.optim.Adam(agent.parameters(), lr=args.learning_rate, eps=1e-5, fused=True)  # one kernel per step
+    # The rollout step and the unroll the loop runs: the functions above, or accel/'s faster ones where they
+    # give the same numbers on this agent (accel checks that now, and prints one line where it steps aside).
+    step_fn, unroll_fn = rollout_step, Agent.unroll
+    if args.accel == "auto" and accel is None:
+        print("accelerator absent (no accel/ beside the script): running the readable PyTorch path", file=sys.stderr)
+    elif args.accel == "auto":
+        step_fn, unroll_fn = accel.attach(agent, rollout_step, Agent.unroll, args.num_envs, args.eps, args.attack_space)
+
+    # ALGO Logic: storage setup. Convention: starts[t] = 1 when obs[t] is the first observation of an
+    # episode (the previous one ended at t - 1, by termination or by truncation). A truncated episode is
+    # not terminal: its step reward gets gamma * V(final_obs) added, so GAE may then cut at the boundary.
+    obs = torch.zeros((args.num_steps, args.num_envs, obs_dim), device=device)  # normalized, as seen (l.12)
+    actions = torch.zeros((args.num_steps, args.num_envs, act_dim), device=device)
+    rewards = torch.zeros((args.num_steps, args.num_envs), device=device)
+    starts = torch.zeros((args.num_steps, args.num_envs), device=device)
+    rollout_features = torch.zeros((args.num_steps, args.num_envs, args.hidden), device=device)  # Phi_t
+    num_chunks = args.num_steps // args.seq_len
+    chunk_h = torch.zeros((num_chunks, args.num_envs, args.hidden), device=device)  # state entering each sequence
+    chunk_c = torch.zeros((num_chunks, args.num_envs, args.hidden), device=device)
+
+    def to_sequences(x):  # (num_steps, num_envs, ...) -> (seq_len, num_sequences, ...); env e chunk k: k * num_envs + e
+        x = x.reshape(num_chunks, args.seq_len, args.num_envs, *x.shape[2:]).transpose(0, 1)
+        return x.reshape(args.seq_len, num_sequences, *x.shape[3:])
+
+    # TRY NOT TO MODIFY: start the game
+    global_step = 0
+    start_time = time.time()
+    rollout_seconds = update_seconds = 0.0
+    next_obs_np, _ = envs.reset(seed=[args.seed + i for i in range(args.num_envs)])
+    next_obs = torch.as_tensor(next_obs_np, dtype=torch.float32, device=device)
+    next_start = torch.ones(args.num_envs, device=device)
+    lstm_state = agent.zero_state(args.num_envs)  # h_0 = 0 (Alg. 1 l.3)
+    episodic_returns = []
+
+    for iteration in range(1, args.num_iterations + 1):  # Alg. 1 l.2
+        if args.anneal_lr:
+            frac = 1.0 - (iteration - 1.0) / args.num_iterations
+            optimizer.param_groups[0]["lr"] = frac * args.learning_rate
+        iteration_start = time.time()
+
+        # ---- Rollout with FGSM attacks (Alg. 1 l.4-15) ----
+        for step in range(args.num_steps):
+            global_step += args.num_envs
+            if step % args.seq_len == 0:
+                chunk_h[step // args.seq_len], chunk_c[step // args.seq_len] = lstm_state[0][0], lstm_state[1][0]
+            attack_mask = torch.from_numpy(attack_rng.random(args.num_envs) < args.p_attack).to(device)  # l.6
+            # l.7-10: FGSM on -V where attacked, the LSTM step on what the agent sees, a_t; into the storage (l.12)
+            obs[step], _, rollout_features[step], lstm_state, actions[step], _ = \
+                step_fn(agent, next_obs, lstm_state, next_start, attack_mask, args.eps, args.attack_space)
+            starts[step] = next_start
+
+            # TRY NOT TO MODIFY: execute the game and log data (l.11)
+            action = actions[step].cpu().numpy().clip(action_low, action_high)
+            next_obs_np, reward, terminations, truncations, infos = envs.step(action)
+            reward = torch.as_tensor(reward, dtype=torch.float32, device=device)
+            idx = np.nonzero(truncations & ~terminations)[0]  # a time-limit cut: bootstrap with V(final_obs)
+            if len(idx) > 0:  # under the episode's own state (an env that also terminated gets no bootstrap)
+                final_obs = torch.as_tensor(np.stack(infos["final_obs"][idx]), dtype=torch.float32, device=device)
+                with torch.no_grad():
+                    final_state = (lstm_state[0][:, idx], lstm_state[1][:, idx])
+                    no_start = torch.zeros(len(idx), device=device)
+                    final_features, _ = agent.step_lstm(agent.normalize(final_obs), final_state, no_start)
+                    reward[idx] += args.gamma * agent.get_value(final_features)
+            rewards[step] = reward
+            next_obs = torch.as_tensor(next_obs_np, dtype=torch.float32, device=device)
+            next_done = np.logical_or(terminations, truncations)
+            next_start = torch.as_tensor(next_done, dtype=torch.float32, device=device)  # l.13: h reset next step
+            if "episode" in infos:
+                finished = infos["_episode"]
+                for r, l in zip(infos["episode"]["r"][finished], infos["episode"]["l"][finished]):
+                    episodic_returns.append(float(r))
+                    if writer:
+                        writer.add_scalar("charts/episodic_return", r, global_step)
+                        writer.add_scalar("charts/episodic_length", l, global_step)
+        rollout_seconds += time.time() - iteration_start
+
+        with torch.no_grad():
+            # ---- v_t and log pi_old(a_t) of the acting policy (l.10, 12), and GAE (l.16) ----
+            values = agent.get_value(rollout_features)  # (num_steps, num_envs)
+            logprobs = agent.action_dist(rollout_features).log_prob(actions).sum(-1)
+            next_features, _ = agent.step_lstm(agent.normalize(next_obs), lstm_state, next_start)
+            next_value = agent.get_value(next_features)
+            advantages, returns = compute_gae(rewards, values, starts, next_value, next_start, args.gamma,
+                                              args.gae_lambda)
+
+        # ---- the batch as whole TBPTT sequences (seq_len, num_sequences, ...) ----
+        b_obs, b_actions = to_sequences(obs), to_sequences(actions)
+        b_starts, b_logprobs = to_sequences(starts), to_sequences(logprobs)
+        b_values, b_advantages, b_returns = to_sequences(values), to_sequences(advantages), to_sequences(returns)
+        if args.tbptt_init == "stored":  # (num_chunks, num_envs, d_h) -> (1, num_sequences, d_h), same order
+            b_init = (chunk_h.reshape(1, num_sequences, args.hidden), chunk_c.reshape(1, num_sequences, args.hidden))
+        else:  # Alg. 1 l.19 as written: a fresh zero state per sequence
+            b_init = agent.zero_state(num_sequences)
+
+        # ---- Optimizing the policy and value (Alg. 1 l.17-29 without l.22-25) ----
+        update_start = time.time()
+        seq_inds = np.arange(num_sequences)
+        clipfracs = []
+        for epoch in range(args.update_epochs):
+            np.random.shuffle(seq_inds)
+            for start in range(0, num_sequences, sequences_per_minibatch):
+                mb = seq_inds[start : start + sequences_per_minibatch]  # whole sequences (l.18)
+                mb_init = (b_init[0][:, mb], b_init[1][:, mb])
+                features, newlogprob, entropy, newvalue = evaluate_sequences(
+                    agent, unroll_fn, b_obs[:, mb], b_starts[:, mb], b_actions[:, mb], mb_init)  # l.19
+                # cap: a ratio above e^20 (an action the old policy all but excluded) carries no gradient, not NaN
+                logratio = (newlogprob - b_logprobs[:, mb]).clamp(max=20.0)
+                ratio = logratio.exp()
+                with torch.no_grad():
+                    old_approx_kl = (-logratio).mean()
+                    approx_kl = ((ratio - 1) - logratio).mean()
+                    clipfracs += [((ratio - 1.0).abs() > args.clip_coef).float().mean().item()]
+                    if epoch == 0 and start == 0:  # 0 up to float error with --tbptt-init stored (tested)
+                        first_ratio_error = (ratio - 1.0).abs().max().item()
+
+                mb_advantages = b_advantages[:, mb]
+                if args.norm_adv:
+                    mb_advantages = (mb_advantages - mb_advantages.mean()) / (mb_advantages.std() + 1e-8)
+
+                # Policy loss (l.20)
+                pg_loss1 = -mb_advantages * ratio
+                pg_loss2 = -mb_advantages * torch.clamp(ratio, 1 - args.clip_coef, 1 + args.clip_coef)
+                pg_loss = torch.max(pg_loss1, pg_loss2).mean()
+                entropy_loss = entropy.mean()
+
+                # Value loss (l.21)
+                if args.clip_vloss:
+                    v_loss_unclipped = (newvalue - b_returns[:, mb]) ** 2
+                    v_clipped = b_values[:, mb] + torch.clamp(newvalue - b_values[:, mb], -args.clip_coef,
+                                                              args.clip_coef)
+                    v_loss_clipped = (v_clipped - b_returns[:, mb]) ** 2
+                    v_loss = 0.5 * torch.max(v_loss_unclipped, v_loss_clipped).mean()
+                else:
+                    v_loss = 0.5 * ((newvalue - b_returns[:, mb]) ** 2).mean()
+
+                loss = pg_loss - args.ent_coef * entropy_loss + v_loss * args.vf_coef  # l.26 without L_detect
+                if not torch.isfinite(loss):
+                    print(f"error: non-finite loss at iteration {iteration} (policy {pg_loss.item()}, "
+                          f"value {v_loss.item()}); stopping, the last good checkpoint is kept", file=sys.stderr)
+                    sys.exit(1)
+
+                optimizer.zero_grad()  # l.27
+                loss.backward()
+                nn.utils.clip_grad_norm_(agent.parameters(), args.max_grad_norm, foreach=True)
+                optimizer.step()
+
+            if args.target_kl is not None and approx_kl > args.target_kl:
+                break
+        update_seconds += time.time() - update_start
+
+        y_pred, y_true = b_values.flatten().cpu().numpy(), b_returns.flatten().cpu().numpy()
+        var_y = np.var(y_true)
+        explained_var = np.nan if var_y == 0 else 1 - np.var(y_true - y_pred) / var_y
+        sps = int(global_step / (time.time() - start_time))
+        recent_return = np.mean(episodic_returns[-10:]) if episodic_returns else float("nan")
+
+        # TRY NOT TO MODIFY: record rewards for plotting purposes
+        if writer:
+            writer.add_scalar("charts/learning_rate", optimizer.param_groups[0]["lr"], global_step)
+            writer.add_scalar("losses/value_loss", v_loss.item(), global_step)
+            writer.add_scalar("losses/policy_loss", pg_loss.item(), global_step)
+            writer.add_scalar("losses/entropy", entropy_loss.item(), global_step)
+            writer.add_scalar("losses/old_approx_kl", old_approx_kl.item(), global_step)
+            writer.add_scalar("losses/approx_kl", approx_kl.item(), global_step)
+            writer.add_scalar("losses/first_minibatch_ratio_error", first_ratio_error, global_step)
+            writer.add_scalar("losses/clipfrac", np.mean(clipfracs), global_step)
+            writer.add_scalar("losses/explained_variance", explained_var, global_step)
+            writer.add_scalar("charts/SPS", sps, global_step)
+        print(f"iter {iteration}/{args.num_iterations} step {global_step} return {recent_return:.1f} SPS {sps}",
+              flush=True)
+
+        if args.save_model and args.checkpoint_every and iteration % args.checkpoint_every == 0:
+            save_checkpoint(checkpoint_path, agent, args, global_step, iteration)
+
+    if args.save_model:
+        save_checkpoint(checkpoint_path, agent, args, global_step, args.num_iterations)
+        print(f"model saved to {checkpoint_path}")
+    print(f"seconds: rollout {rollout_seconds:.2f} update {update_seconds:.2f} total {time.time() - start_time:.2f}")
+    envs.close()
+    if writer:
+        writer.close()

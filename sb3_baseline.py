@@ -1,0 +1,182 @@
+# The paper's PPO baseline (section 6.3): Stable-Baselines3 PPO with the RL Zoo's tuned HalfCheetah
+# hyperparameters and VecNormalize, trained clean (no attack). eval.py attacks it with the same FGSM as TRIDENT,
+# through its normalization and its own value network, via load_agent below.
+# Hyperparameters: rl-baselines3-zoo hyperparams/ppo.yml, HalfCheetah-v4 entry (../shared/reference/anchors.md).
+import math
+import os
+import sys
+import time
+from dataclasses import asdict, dataclass
+
+import gymnasium as gym
+import numpy as np
+import torch
+import torch.nn as nn
+import tyro
+
+ALGO = "sb3_baseline"
+# rl-baselines3-zoo, ppo.yml, HalfCheetah-v4: normalize true, n_envs 1, 1e6 steps
+ZOO = dict(n_steps=512, batch_size=64, gamma=0.98, learning_rate=2.0633e-05, ent_coef=0.000401762, clip_range=0.1,
+           n_epochs=20, gae_lambda=0.92, max_grad_norm=0.8, vf_coef=0.58096)
+POLICY = dict(log_std_init=-2.0, ortho_init=False, net_arch=dict(pi=[256, 256], vf=[256, 256]))  # + ReLU
+
+
+@dataclass
+class Args:
+    exp_name: str = ALGO
+    """the name of this experiment (part of the run name)"""
+    seed: int = 1
+    """seed of the experiment"""
+    env_id: str = "HalfCheetah-v5"
+    """the id of the environment"""
+    total_timesteps: int = 1_000_000
+    """total environment steps of the experiment (the Zoo's 1e6)"""
+    threads: int = 1
+    """torch intra-op threads"""
+    output_dir: str = "runs"
+    """the run folder runs/<run_name> goes here: tensorboard events, model.zip, vecnormalize.pkl, sb3_baseline.pt"""
+    checkpoint_every: int = 100_000
+    """also write the checkpoints every N env steps (0: only at the end)"""
+    progress: bool = True
+    """show SB3's progress bar"""
+
+
+def fail(message):
+    """Bad input: one line naming the problem, exit status 2, no traceback."""
+    print(f"{os.path.basename(sys.argv[0] or ALGO)}: error: {message}", file=sys.stderr)
+    sys.exit(2)
+
+
+def check_args(args):
+    if args.total_timesteps < ZOO["n_steps"]:
+        fail(f"--total-timesteps {args.total_timesteps} is less than one rollout ({ZOO['n_steps']})")
+    if args.threads < 1 or args.checkpoint_every < 0:
+        fail(f"--threads must be >= 1 and --checkpoint-every >= 0, got {args.threads} and {args.checkpoint_every}")
+    try:
+        env = gym.make(args.env_id)
+    except Exception as e:  # gymnasium raises several error types for a bad id
+        fail(f"--env-id {args.env_id!r} cannot be made: {e}")
+    obs_space, act_space = env.observation_space, env.action_space
+    env.close()
+    if not isinstance(act_space, gym.spaces.Box):
+        fail(f"--env-id {args.env_id}: action space {act_space} is not a Box (the baseline is for continuous control)")
+    if not isinstance(obs_space, gym.spaces.Box) or len(obs_space.shape) != 1:
+        fail(f"--env-id {args.env_id}: observation space {obs_space} is not a flat Box")
+
+
+class Agent(nn.Module):
+    """SB3's trained policy behind the agent interface eval.py drives. It has no recurrence and no detector: the
+    features are the normalized observation and the state passes through untouched."""
+
+    def __init__(self, policy, obs_mean, obs_var, clip_obs, epsilon):
+        super().__init__()
+        self.policy, self.clip_obs, self.epsilon = policy, clip_obs, epsilon
+        self.obs_dim, self.act_dim = obs_mean.shape[0], policy.action_space.shape[0]
+        self.register_buffer("obs_mean", obs_mean)
+        self.register_buffer("obs_var", obs_var)
+
+    def normalize(self, obs_raw):  # VecNormalize's formula
+        obs_norm = (obs_raw - self.obs_mean) / torch.sqrt(self.obs_var + self.epsilon)
+        return torch.clamp(obs_norm, -self.clip_obs, self.clip_obs)
+
+    def zero_state(self, batch):
+        return torch.zeros(1, batch, 1), torch.zeros(1, batch, 1)
+
+    def step_lstm(self, obs_norm, state, episode_start):
+        return obs_norm, state
+
+    def get_value(self, features):
+        return self.policy.predict_values(features).squeeze(-1)
+
+    def action_dist(self, features):
+        return self.policy.get_distribution(features).distribution  # a torch Normal; .mean: SB3's deterministic action
+
+
+def save_checkpoint(path, model, vec_normalize, args, global_step):
+    """Atomic (temp file, then rename). Tensors and plain values only: torch.load(..., weights_only=True) reads it."""
+    import mujoco
+    import stable_baselines3
+
+    checkpoint = {
+        "algo": ALGO,
+        "args": asdict(args),
+        "env_id": args.env_id,
+        "zoo_hyperparameters": dict(ZOO),
+        "policy_kwargs": {**POLICY, "activation_fn": "ReLU"},
+        "state_dict": {k: v.detach().cpu() for k, v in model.policy.state_dict().items()},
+        "obs_rms": {"mean": torch.as_tensor(vec_normalize.obs_rms.mean, dtype=torch.float32),
+                    "var": torch.as_tensor(vec_normalize.obs_rms.var, dtype=torch.float32),
+                    "count": float(vec_normalize.obs_rms.count)},
+        "clip_obs": float(vec_normalize.clip_obs),
+        "epsilon": float(vec_normalize.epsilon),
+        "obs_dim": int(vec_normalize.observation_space.shape[0]),
+        "act_dim": int(vec_normalize.action_space.shape[0]),
+        "versions": {"torch": str(torch.__version__), "gymnasium": str(gym.__version__),
+                     "mujoco": str(mujoco.__version__), "stable_baselines3": str(stable_baselines3.__version__),
+                     "numpy": str(np.__version__)},
+        "global_step": int(global_step),
+    }
+    tmp = f"{path}.tmp"
+    torch.save(checkpoint, tmp)
+    os.replace(tmp, path)
+
+
+def load_agent(path):
+    """Rebuild SB3's policy from a checkpoint (data only: weights_only=True). Returns (agent, checkpoint)."""
+    from stable_baselines3.common.policies import ActorCriticPolicy
+
+    checkpoint = torch.load(path, map_location="cpu", weights_only=True)
+    if not isinstance(checkpoint, dict) or checkpoint.get("algo") != ALGO:
+        raise ValueError(f"{path} is not a {ALGO} checkpoint")
+    env = gym.make(checkpoint["env_id"])
+    policy_kwargs = {k: v for k, v in checkpoint["policy_kwargs"].items() if k != "activation_fn"}
+    policy = ActorCriticPolicy(env.observation_space, env.action_space, lambda _: 0.0, activation_fn=nn.ReLU,
+                               **policy_kwargs)
+    env.close()
+    policy.load_state_dict(checkpoint["state_dict"])
+    rms = checkpoint["obs_rms"]
+    agent = Agent(policy.eval(), rms["mean"], rms["var"], checkpoint["clip_obs"], checkpoint["epsilon"])
+    return agent.eval(), checkpoint
+
+
+if __name__ == "__main__":
+    args = tyro.cli(Args)
+    check_args(args)
+    from stable_baselines3 import PPO
+    from stable_baselines3.common.callbacks import BaseCallback
+    from stable_baselines3.common.env_util import make_vec_env
+    from stable_baselines3.common.logger import configure
+    from stable_baselines3.common.vec_env import VecNormalize
+
+    run_name = f"{args.env_id}__{args.exp_name}__{args.seed}__{int(time.time())}"
+    run_dir = os.path.join(args.output_dir, run_name)
+    os.makedirs(run_dir, exist_ok=True)
+    checkpoint_path = os.path.join(run_dir, f"{ALGO}.pt")
+    torch.set_num_threads(args.threads)
+
+    # env setup: one env, VecNormalize on observations and rewards (the Zoo's normalize: true, its gamma)
+    envs = VecNormalize(make_vec_env(args.env_id, n_envs=1, seed=args.seed), gamma=ZOO["gamma"])
+    model = PPO("MlpPolicy", envs, policy_kwargs={**POLICY, "activation_fn": nn.ReLU}, seed=args.seed, device="cpu",
+                verbose=0, **ZOO)
+    model.set_logger(configure(run_dir, ["tensorboard"]))  # runs/<run_name>/events.out.tfevents.*
+
+    class SaveEvery(BaseCallback):
+        """Write the checkpoints every --checkpoint-every env steps, so a crash leaves the last good ones."""
+
+        def _on_step(self):
+            if args.checkpoint_every and self.num_timesteps % args.checkpoint_every < envs.num_envs:
+                save_checkpoint(checkpoint_path, model, envs, args, self.num_timesteps)
+            return True
+
+    start_time = time.time()
+    model.learn(total_timesteps=args.total_timesteps, callback=SaveEvery(), progress_bar=args.progress)
+    seconds = time.time() - start_time
+    model.save(os.path.join(run_dir, "model.zip"))  # SB3's own files, for SB3 users
+    envs.save(os.path.join(run_dir, "vecnormalize.pkl"))
+    save_checkpoint(checkpoint_path, model, envs, args, model.num_timesteps)
+    returns = [info["r"] for info in model.ep_info_buffer]
+    recent = np.mean(returns[-10:]) if returns else math.nan
+    sps = int(model.num_timesteps / seconds)
+    print(f"step {model.num_timesteps} return {recent:.1f} SPS {sps} seconds {seconds:.2f}")
+    print(f"model saved to {checkpoint_path}")
+    envs.close()
