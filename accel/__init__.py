@@ -32,6 +32,7 @@ import tempfile
 
 import torch
 import torch.nn as nn
+from torch.optim.optimizer import register_optimizer_step_post_hook
 
 HERE = os.path.dirname(os.path.abspath(__file__))
 SOURCES = ("linear.h", "rollout_step.c")
@@ -40,6 +41,16 @@ SOURCES = ("linear.h", "rollout_step.c")
 # -fopenmp: the envs are split over torch's OpenMP threads.
 CFLAGS = ("-O3", "-march=native", "-ffast-math", "-fPIC", "-fno-semantic-interposition", "-fopenmp")
 TOLERANCE = dict(rtol=1e-4, atol=1e-5)
+RECHECK_EVERY = 256  # calls of the C step between two checks against the script's step on the live inputs
+optimizer_steps = 0  # every optimizer.step() anywhere: fused Adam changes weights without bumping their versions
+
+
+def _count_optimizer_step(optimizer, args, kwargs):
+    global optimizer_steps
+    optimizer_steps += 1
+
+
+register_optimizer_step_post_hook(_count_optimizer_step)
 
 
 def say(message):
@@ -97,14 +108,18 @@ def pack_panels(w):
 
 
 class RolloutStep:
-    """The script's rollout_step for one agent, in one C call. The weights are packed again whenever an
-    optimizer step has changed them (torch's in-place version counters tell); the running statistics are read
-    and merged in place."""
+    """The script's rollout_step for one agent, in one C call. The weights are packed again whenever they may
+    have changed: after any optimizer step (a global post-step hook counts them; fused Adam does not bump the
+    tensors' version counters) or any in-place edit that bumps a version counter. The running statistics are
+    read and merged in place. With readable_step given, every RECHECK_EVERY calls the call is also run through
+    the script's own step on copies of the agent; if the two differ, one line says so and the script's step
+    runs from then on (a weight change neither signal saw, say through .data, cannot go unnoticed)."""
 
-    def __init__(self, lib, agent, num_envs, eps, attack_space):
+    def __init__(self, lib, agent, num_envs, eps, attack_space, readable_step=None):
         self.lib, self.agent, self.num_envs, self.eps, self.attack_space = lib, agent, num_envs, float(eps), attack_space
         self.work = torch.empty(num_envs * (20 * agent.hidden + 2 * agent.obs_dim))
-        self.params, self.versions = list(agent.parameters()), None
+        self.params, self.versions, self.prepared_at = list(agent.parameters()), None, None
+        self.readable_step, self.calls, self.fallen_back = readable_step, 0, False
 
     @torch.no_grad()
     def prepare(self):
@@ -116,14 +131,50 @@ class RolloutStep:
             actor2.weight.t(), actor2.bias, agent.actor_logstd.exp())]
         self.fixed_ptrs = [agent.obs_mean.data_ptr(), agent.obs_var.data_ptr(), agent.obs_count.data_ptr(),
                            *(w.data_ptr() for w in self.weights)]
-        self.versions = [p._version for p in self.params]
+        self.versions, self.prepared_at = [p._version for p in self.params], optimizer_steps
 
-    @torch.no_grad()
     def __call__(self, agent, obs_raw, lstm_state, episode_start, attack_mask, eps, attack_space):
         if agent is not self.agent or float(eps) != self.eps or attack_space != self.attack_space:
             raise ValueError("accel.RolloutStep was built for another agent, eps or attack space")
-        if [p._version for p in self.params] != self.versions:
+        if self.fallen_back:
+            return self.readable_step(agent, obs_raw, lstm_state, episode_start, attack_mask, eps, attack_space)
+        self.calls += 1
+        if self.readable_step is not None and self.calls % RECHECK_EVERY == 1:
+            difference = self.difference(obs_raw, lstm_state, episode_start, attack_mask)
+            if difference:
+                say(f"the C rollout step drifted from the script's rollout_step ({difference}); running the readable "
+                    "one from now on")
+                self.fallen_back = True
+                return self.readable_step(agent, obs_raw, lstm_state, episode_start, attack_mask, eps, attack_space)
+        return self.step(obs_raw, lstm_state, episode_start, attack_mask)
+
+    def difference(self, obs_raw, lstm_state, episode_start, attack_mask):
+        """None if this step (with the packed weights it would use now) and the script's give the same outputs
+        on these inputs, each on its own copy of the agent's statistics."""
+        reference, fast = copy.deepcopy(self.agent), copy.deepcopy(self.agent)
+        if self.versions is None or self.stale():
             self.prepare()
+        pointers = [fast.obs_mean.data_ptr(), fast.obs_var.data_ptr(), fast.obs_count.data_ptr(), *self.fixed_ptrs[3:]]
+        with torch.random.fork_rng():
+            torch.manual_seed(1)
+            expected = self.readable_step(reference, obs_raw, lstm_state, episode_start, attack_mask, self.eps,
+                                          self.attack_space)
+            torch.manual_seed(1)
+            got = self.step(obs_raw, lstm_state, episode_start, attack_mask, pointers)
+        return outputs_difference(got, expected, fast, reference)
+
+    def stale(self):
+        return self.prepared_at != optimizer_steps or [p._version for p in self.params] != self.versions
+
+    @torch.no_grad()
+    def step(self, obs_raw, lstm_state, episode_start, attack_mask, fixed_ptrs=None):
+        """The C call. fixed_ptrs: the addresses of the statistics and the packed weights (default: this step's
+        own, packed again first where they may be stale)."""
+        agent = self.agent
+        if fixed_ptrs is None:
+            if self.versions is None or self.stale():
+                self.prepare()
+            fixed_ptrs = self.fixed_ptrs
         num_envs, obs_dim = obs_raw.shape
         if num_envs > self.num_envs:
             raise ValueError(f"accel.RolloutStep was built for {self.num_envs} envs, got {num_envs}")
@@ -137,7 +188,7 @@ class RolloutStep:
         features, mean, action = torch.empty(num_envs, hidden), torch.empty(num_envs, act_dim), torch.empty(num_envs, act_dim)
         self.lib.rollout_step(num_envs, obs_dim, hidden, act_dim, obs_raw.data_ptr(), h_in.data_ptr(), c_in.data_ptr(),
                               episode_start.data_ptr(), attack_mask.data_ptr(), noise.data_ptr(), self.eps,
-                              int(self.attack_space == "normalized"), agent.clip_obs, *self.fixed_ptrs, seen.data_ptr(),
+                              int(self.attack_space == "normalized"), agent.clip_obs, *fixed_ptrs, seen.data_ptr(),
                               norm.data_ptr(), clean.data_ptr(), h.data_ptr(), c.data_ptr(), features.data_ptr(),
                               mean.data_ptr(), action.data_ptr(), self.work.data_ptr())
         return norm, clean, features, (h, c), action, (norm != clean).any(1)
@@ -181,6 +232,22 @@ def probe_inputs(agent, num_envs, generator):
     return obs, state, start, mask
 
 
+def outputs_difference(got, expected, fast, reference):
+    """None if two rollout-step results (and the statistics they left in two agent copies) agree to float
+    tolerance, else the name of the first output that differs."""
+    names = ("normalized observation (the perturbation)", "clean observation", "features", "state", "action")
+    for name, a, b in zip(names, got, expected):
+        for x, y in zip(a, b) if name == "state" else [(a, b)]:
+            if x.shape != y.shape or not torch.allclose(x, y, **TOLERANCE):
+                return f"{name} differs"
+    if not torch.equal(got[5], expected[5].bool()):
+        return "the attack labels differ"
+    for name in ("obs_mean", "obs_var", "obs_count"):
+        if not torch.allclose(getattr(fast, name), getattr(reference, name), **TOLERANCE):
+            return f"the running statistics ({name}) differ"
+    return None
+
+
 def step_difference(agent, readable_step, lib, num_envs, eps):
     """The largest gap between the script's rollout_step and the C step on copies of the live agent, over both
     attack spaces, or a string naming the first output that differs beyond float tolerance."""
@@ -193,16 +260,9 @@ def step_difference(agent, readable_step, lib, num_envs, eps):
             expected = readable_step(reference, obs, state, start, mask, eps, attack_space)
             torch.manual_seed(1)
             got = RolloutStep(lib, fast, num_envs, eps, attack_space)(fast, obs, state, start, mask, eps, attack_space)
-        names = ("normalized observation (the perturbation)", "clean observation", "features", "state", "action")
-        for name, a, b in zip(names, got, expected):
-            for x, y in zip(a, b) if name == "state" else [(a, b)]:
-                if x.shape != y.shape or not torch.allclose(x, y, **TOLERANCE):
-                    return f"{name} differs in attack space {attack_space}"
-        if not torch.equal(got[5], expected[5].bool()):
-            return f"the attack labels differ in attack space {attack_space}"
-        for name in ("obs_mean", "obs_var", "obs_count"):
-            if not torch.allclose(getattr(fast, name), getattr(reference, name), **TOLERANCE):
-                return f"the running statistics ({name}) differ"
+        difference = outputs_difference(got, expected, fast, reference)
+        if difference:
+            return f"{difference} in attack space {attack_space}"
     return None
 
 
@@ -249,7 +309,7 @@ def attach(agent, rollout_step, unroll, num_envs, eps, attack_space):
             if difference:
                 say(f"refused the C rollout step: {difference} from the script's rollout_step; running the readable one")
             else:
-                step_fn = RolloutStep(lib, agent, num_envs, eps, attack_space)
+                step_fn = RolloutStep(lib, agent, num_envs, eps, attack_space, readable_step=rollout_step)
                 used.append("the C rollout step")
     if "unroll" in pieces:
         difference = unroll_difference(agent, unroll)

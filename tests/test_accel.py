@@ -79,12 +79,13 @@ def test_c_rollout_step_gives_the_same_result_on_any_number_of_threads():
 
 
 @needs_gcc
-def test_c_rollout_step_sees_the_weights_after_an_optimizer_step():
+@pytest.mark.parametrize("fused", [False, True])  # fused Adam changes the weights without bumping their versions
+def test_c_rollout_step_sees_the_weights_after_an_optimizer_step(fused):
     agent = make_agent()
     step = accel.RolloutStep(accel.load_library(), agent, NUM_ENVS, EPS, "raw")
     inputs = step_inputs()
     step(agent, *inputs, EPS, "raw")
-    optimizer = torch.optim.Adam(agent.parameters(), lr=0.1)
+    optimizer = torch.optim.Adam(agent.parameters(), lr=0.1, fused=fused)
     agent.get_value(agent.step_lstm(torch.randn(4, OBS_DIM), agent.zero_state(4), torch.zeros(4))[0]).sum().backward()
     optimizer.step()  # changes the weights in place, as the update does
     reference = copy.deepcopy(agent)
@@ -94,6 +95,26 @@ def test_c_rollout_step_sees_the_weights_after_an_optimizer_step():
     expected = rollout_step(reference, *inputs, EPS, "raw")
     torch.testing.assert_close(got[2], expected[2], rtol=1e-4, atol=1e-5)
     torch.testing.assert_close(got[4], expected[4], rtol=1e-4, atol=1e-5)
+
+
+@needs_gcc
+def test_a_weight_change_no_signal_sees_is_caught_by_the_recheck_and_the_readable_step_takes_over(monkeypatch, capsys):
+    monkeypatch.setattr(accel, "RECHECK_EVERY", 3)
+    agent = make_agent()
+    step = accel.RolloutStep(accel.load_library(), agent, NUM_ENVS, EPS, "raw", readable_step=rollout_step)
+    inputs = step_inputs()
+    for _ in range(3):
+        step(agent, *inputs, EPS, "raw")
+    assert not step.fallen_back and capsys.readouterr().err == ""
+    agent.actor_mean[0].weight.data.mul_(2.0)  # through .data: no version bump, no optimizer step
+    step(agent, *inputs, EPS, "raw")  # call 4: checked against the script's step
+    assert step.fallen_back
+    assert "the C rollout step drifted from the script's rollout_step (action differs)" in capsys.readouterr().err
+    reference = copy.deepcopy(agent)
+    torch.manual_seed(4)
+    got = step(agent, *inputs, EPS, "raw")
+    torch.manual_seed(4)
+    assert torch.equal(got[4], rollout_step(reference, *inputs, EPS, "raw")[4])  # the readable step, exactly
 
 
 @needs_gcc

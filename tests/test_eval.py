@@ -96,9 +96,9 @@ def inputs():
 @pytest.mark.parametrize("kind", ["fgsm", "pgd", "mad", "random", "gaussian", "adaptive", "none"])
 @pytest.mark.parametrize("space", ["raw", "normalized"])
 def test_every_attack_stays_in_the_eps_ball(agent, kind, space):
-    radius, noise = attack_scale(agent, EPS, 1.0, space)
+    radius, noise, data = *attack_scale(agent, EPS, 1.0, space), inputs()
     for row in range(B):
-        obs, state, start = one_row(row)
+        obs, state, start = one_row(data, row)
         attacked = attack_observation(kind, agent, obs, state, start, radius, steps=5, noise_std=noise,
                                       generator=torch.Generator().manual_seed(0), prev_features=torch.randn(1, 32))
         assert torch.all((attacked - obs).abs() <= radius + 1e-6)
@@ -106,8 +106,8 @@ def test_every_attack_stays_in_the_eps_ball(agent, kind, space):
             assert torch.all((agent.normalize(attacked) - agent.normalize(obs)).abs() <= EPS + 1e-5)
 
 
-def one_row(row):
-    obs, state, start = inputs()
+def one_row(data, row):
+    obs, state, start = data
     return obs[row : row + 1], (state[0][:, row : row + 1], state[1][:, row : row + 1]), start[row : row + 1]
 
 
@@ -125,9 +125,9 @@ def test_gaussian_noise_std_is_in_the_units_of_eps(agent, space):
 
 
 def test_eval_fgsm_is_the_training_attack(agent):
-    obs, state, start = inputs()
+    obs, state, start = data = inputs()
     for row in range(B):
-        o, st, sta = one_row(row)
+        o, st, sta = one_row(data, row)
         torch.testing.assert_close(
             attack_observation("fgsm", agent, o, st, sta, torch.full((OBS_DIM,), EPS)),
             fgsm_attack(agent, obs, state, start, EPS, torch.ones(B, dtype=torch.bool))[row : row + 1],
@@ -135,10 +135,9 @@ def test_eval_fgsm_is_the_training_attack(agent):
 
 
 def test_adaptive_attack_lowers_the_value_and_stays_under_the_detector_threshold(agent):
-    radius = torch.full((OBS_DIM,), 0.5)
-    lowered = 0
+    radius, lowered, data = torch.full((OBS_DIM,), 0.5), 0, inputs()
     for row in range(B):
-        obs, state, start = one_row(row)
+        obs, state, start = one_row(data, row)
         prev = torch.randn(1, 32)
         with torch.no_grad():
             clean_logit = agent.detect(prev, agent.normalize(obs))[2].item()
@@ -166,9 +165,9 @@ def policy_kl(agent, clean, attacked, state, start):
 
 def test_fgsm_and_pgd_lower_the_value_and_mad_raises_the_kl(agent):
     torch.nn.init.orthogonal_(agent.actor_mean[2].weight, 1.0)  # a fresh actor's output layer (std 0.01) barely moves
-    radius = torch.full((OBS_DIM,), EPS)
+    radius, data = torch.full((OBS_DIM,), EPS), inputs()
     for row in range(B):
-        obs, state, start = one_row(row)
+        obs, state, start = one_row(data, row)
         v_clean = value(agent, obs, state, start)
         for kind in ("fgsm", "pgd"):
             attacked = attack_observation(kind, agent, obs, state, start, radius, steps=10,

@@ -1,0 +1,141 @@
+"""What every experiment script must keep the same (their code is duplicated on purpose), on the real envs."""
+import glob
+import importlib
+import json
+import subprocess
+import sys
+
+import pytest
+import torch
+
+from conftest import script
+
+TRIDENT_FAMILY = ["trident_ppo_lstm", "nodetect_ablation", "ff_ablation"]
+SCRIPTS = TRIDENT_FAMILY + ["sb3_baseline"]
+OBS_DIM, ACT_DIM, NUM_ENVS, EPS = 17, 6, 8, 0.15
+TINY = {
+    "trident_ppo_lstm": ["--num-envs", "2", "--num-steps", "64", "--seq-len", "16", "--num-minibatches", "2",
+                         "--update-epochs", "1", "--total-timesteps", "512"],
+    "nodetect_ablation": ["--num-envs", "2", "--num-steps", "64", "--seq-len", "16", "--num-minibatches", "2",
+                          "--update-epochs", "1", "--total-timesteps", "512"],
+    "ff_ablation": ["--num-envs", "2", "--num-steps", "64", "--num-minibatches", "2", "--update-epochs", "1",
+                    "--total-timesteps", "512"],
+    "sb3_baseline": ["--total-timesteps", "1024", "--no-progress"],
+}
+
+
+def agent_of(name):
+    module = importlib.import_module(name)
+    torch.manual_seed(0)
+    agent = module.Agent(OBS_DIM, ACT_DIM, hidden=32)
+    agent.update_obs_rms(torch.randn(500, OBS_DIM) * 3 + 1)
+    return module, agent
+
+
+@pytest.mark.parametrize("name", TRIDENT_FAMILY)
+def test_fgsm_stays_in_the_eps_ball_and_lowers_the_value(name):
+    module, agent = agent_of(name)
+    obs, state = torch.randn(NUM_ENVS, OBS_DIM), agent.zero_state(NUM_ENVS)
+    state = (state[0] + 0.3 * torch.randn_like(state[0]), state[1] + 0.3 * torch.randn_like(state[1]))
+    start, mask = torch.zeros(NUM_ENVS), torch.tensor([True, False] * (NUM_ENVS // 2))
+    attacked = module.fgsm_attack(agent, obs, state, start, EPS, mask)
+    delta = (attacked - obs).abs()
+    assert torch.all(delta <= EPS + 1e-6) and torch.all(delta[~mask] == 0)
+    torch.testing.assert_close(delta[mask].amax(1), torch.full((int(mask.sum()),), EPS))
+    with torch.no_grad():
+        value = lambda x: agent.get_value(agent.step_lstm(agent.normalize(x), state, start)[0])  # noqa: E731
+        assert torch.all(value(attacked)[mask] < value(obs)[mask])
+
+
+@pytest.mark.parametrize("name", TRIDENT_FAMILY[1:])
+def test_gae_is_the_main_scripts(name):
+    from trident_ppo_lstm import compute_gae
+
+    torch.manual_seed(2)
+    rewards, values, starts = torch.randn(16, 3), torch.randn(16, 3), (torch.rand(16, 3) < 0.2).float()
+    next_value, next_start = torch.randn(3), torch.tensor([0.0, 1.0, 0.0])
+    expected = compute_gae(rewards, values, starts, next_value, next_start, 0.99, 0.95)
+    got = importlib.import_module(name).compute_gae(rewards, values, starts, next_value, next_start, 0.99, 0.95)
+    for a, b in zip(got, expected):
+        assert torch.equal(a, b)
+
+
+def train_tiny(name, cwd):
+    result = subprocess.run([sys.executable, script(f"{name}.py"), *TINY[name]], cwd=cwd, capture_output=True,
+                            text=True, timeout=600)
+    assert result.returncode == 0, result.stderr
+    (checkpoint,) = glob.glob(str(cwd / "runs" / "*" / "*.pt"))
+    return checkpoint, result
+
+
+@pytest.mark.parametrize("name", SCRIPTS)
+def test_a_tiny_run_writes_a_checkpoint_that_eval_evaluates(name, tmp_path):
+    checkpoint, result = train_tiny(name, tmp_path)
+    raw = torch.load(checkpoint, weights_only=True)  # data, never code
+    assert raw["algo"] == name and raw["env_id"] == "HalfCheetah-v5" and raw["global_step"] >= 512
+    accel_lines = [line for line in result.stderr.splitlines() if line.startswith("accel:")]
+    if name in ("trident_ppo_lstm", "nodetect_ablation"):  # the accelerator's check passes on both
+        assert accel_lines and ("using the C rollout step" in accel_lines[0] or "cannot be built" in accel_lines[0])
+    else:
+        assert not accel_lines
+    out = tmp_path / "eval.json"
+    evaluated = subprocess.run([sys.executable, script("eval.py"), checkpoint, "--episodes", "1", "--attack", "fgsm",
+                                "none", "--calibration-episodes", "1", "--json", str(out), "--no-progress"],
+                               cwd=tmp_path, capture_output=True, text=True, timeout=600)
+    assert evaluated.returncode == 0, evaluated.stderr
+    (entry,) = json.loads(out.read_text())["checkpoints"]
+    assert entry["algo"] == name and [r["lengths"] for r in entry["results"]] == [[1000], [1000]]
+    has_detector = name in ("trident_ppo_lstm", "ff_ablation")
+    assert all((r["detection"] is not None) == has_detector for r in entry["results"])
+    assert (entry["calibrated_threshold"] is not None) == has_detector
+    if has_detector:
+        assert entry["results"][0]["detection"]["attacked_steps"] > 0
+    if name == "sb3_baseline":  # SB3's own files beside ours, for SB3 users
+        run_dir = glob.glob(str(tmp_path / "runs" / "*"))[0]
+        assert glob.glob(run_dir + "/model.zip") and glob.glob(run_dir + "/vecnormalize.pkl")
+        assert glob.glob(run_dir + "/events.out.tfevents.*")
+
+
+def test_the_sb3_agent_acts_as_sb3_predicts(tmp_path):
+    """eval.py's view of the SB3 policy (normalization, mean action, value) is SB3's own."""
+    from stable_baselines3 import PPO
+    from stable_baselines3.common.vec_env import DummyVecEnv, VecNormalize
+
+    import gymnasium as gym
+    from sb3_baseline import load_agent
+
+    checkpoint, _ = train_tiny("sb3_baseline", tmp_path)
+    run_dir = glob.glob(str(tmp_path / "runs" / "*"))[0]
+    agent, _ = load_agent(checkpoint)
+    model = PPO.load(run_dir + "/model.zip", device="cpu")
+    vec = VecNormalize.load(run_dir + "/vecnormalize.pkl", DummyVecEnv([lambda: gym.make("HalfCheetah-v5")]))
+    obs = torch.randn(5, OBS_DIM) * 2
+    expected_action, _ = model.predict(vec.normalize_obs(obs.numpy()), deterministic=True)
+    with torch.no_grad():
+        features, _ = agent.step_lstm(agent.normalize(obs), agent.zero_state(5), torch.zeros(5))
+        action = agent.action_dist(features).mean.clamp(-1, 1)
+        value = agent.get_value(features)
+        expected_value = model.policy.predict_values(torch.as_tensor(vec.normalize_obs(obs.numpy()))).squeeze(-1)
+    torch.testing.assert_close(action, torch.as_tensor(expected_action), rtol=1e-5, atol=1e-5)
+    torch.testing.assert_close(value, expected_value, rtol=1e-5, atol=1e-5)
+
+
+@pytest.mark.parametrize("name", SCRIPTS)
+@pytest.mark.parametrize("flags, message", [
+    (["--total-timesteps", "10"], "--total-timesteps 10 is less than one rollout"),
+    (["--env-id", "CartPole-v1"], "is not a Box"),
+    (["--env-id", "NoSuchEnv-v0"], "cannot be made"),
+])
+def test_bad_flags_are_refused_in_one_line(name, flags, message, tmp_path):
+    result = subprocess.run([sys.executable, script(f"{name}.py"), *flags], cwd=tmp_path, capture_output=True,
+                            text=True, timeout=120)
+    assert result.returncode == 2 and message in result.stderr, result.stderr
+    assert "Traceback" not in result.stderr and len(result.stderr.strip().splitlines()) == 1
+    assert not (tmp_path / "runs").exists()
+
+
+@pytest.mark.parametrize("name", TRIDENT_FAMILY)
+def test_eps_out_of_range_is_refused(name, tmp_path):
+    result = subprocess.run([sys.executable, script(f"{name}.py"), "--eps", "inf"], cwd=tmp_path, capture_output=True,
+                            text=True, timeout=120)
+    assert result.returncode == 2 and "--eps must be a finite number >= 0" in result.stderr
