@@ -1,6 +1,6 @@
 """Evaluate checkpoints clean and under a suite of observation attacks, with full detection metrics.
 
-    python eval.py runs/<run>/trident.pt                       # the paper's Table 1 (FGSM and clean), 200 episodes
+    python eval.py runs/<run>/trident.pt                       # the paper's Table 1 (FGSM, clean), 200 episodes
     python eval.py a.pt b.pt --attack fgsm pgd mad random gaussian adaptive none --json results/table.json
     python eval.py a.pt --eps 0.05 0.1 0.15 0.2                # one row per eps: return and detection against eps
 
@@ -17,7 +17,7 @@ TPR at 1%/5% FPR with the threshold picked on the test episodes themselves (an u
 
 Each checkpoint is rebuilt by its own script's `load_agent` (dispatch on the recorded algo). The agent
 eval drives must have:
-    obs_dim, obs_var (the normalizer's running variance, (obs_dim,)), normalize(obs_raw) -> obs_norm,
+    obs_dim, act_dim, obs_var (the normalizer's running variance, (obs_dim,)), normalize(obs_raw) -> obs_norm,
     zero_state(n) -> state, step_lstm(obs_norm, state, episode_start) -> (features, state),
     get_value(features) -> (n,), action_dist(features) -> a torch Distribution whose .mean is the action,
 and, if it has a detector, detect(prev_features, obs_norm) -> (obs_pred, residual, logit).
@@ -37,8 +37,7 @@ import torch
 import tyro
 
 # algo recorded in a checkpoint -> the script that defines its Agent and load_agent
-SCRIPTS = {"trident_ppo_lstm": "trident_ppo_lstm", "ff_ablation": "ff_ablation", "nodetect_ablation": "nodetect_ablation",
-           "sb3_baseline": "sb3_baseline"}
+SCRIPTS = {name: name for name in ("trident_ppo_lstm", "ff_ablation", "nodetect_ablation", "sb3_baseline")}
 ATTACKS = ("fgsm", "pgd", "mad", "random", "gaussian", "adaptive", "none")
 
 
@@ -87,6 +86,10 @@ def fail(message):
     sys.exit(2)
 
 
+def first_line(error):
+    return (str(error).splitlines() or [""])[0][:120]
+
+
 def load(path):
     """(agent, checkpoint) for any checkpoint this project writes; one clear line on a bad file."""
     if not os.path.isfile(path):
@@ -94,7 +97,7 @@ def load(path):
     try:
         checkpoint = torch.load(path, map_location="cpu", weights_only=True)
     except Exception as e:
-        fail(f"{path}: not a readable torch checkpoint ({type(e).__name__}: {str(e).splitlines()[0][:120]})")
+        fail(f"{path}: not a readable torch checkpoint ({type(e).__name__}: {first_line(e)})")
     if not isinstance(checkpoint, dict) or "algo" not in checkpoint:
         fail(f"{path}: not a checkpoint of this project (no 'algo' recorded)")
     algo = checkpoint["algo"]
@@ -110,17 +113,21 @@ def load(path):
     try:
         agent, checkpoint = module.load_agent(path)
     except Exception as e:
-        fail(f"{path}: cannot rebuild the {algo} agent ({type(e).__name__}: {str(e).splitlines()[0][:120]})")
+        fail(f"{path}: cannot rebuild the {algo} agent ({type(e).__name__}: {first_line(e)})")
+    if not all(torch.isfinite(t).all() for t in agent.state_dict().values() if t.is_floating_point()):
+        fail(f"{path}: the checkpoint holds non-finite (nan or inf) weights or statistics")
     import gymnasium as gym
 
     try:
         env = gym.make(checkpoint["env_id"])
     except Exception as e:
         fail(f"{path}: env {checkpoint['env_id']!r} cannot be made ({type(e).__name__})")
-    obs_shape = env.observation_space.shape
+    obs_shape, act_shape = env.observation_space.shape, getattr(env.action_space, "shape", None)
     env.close()
     if obs_shape != (agent.obs_dim,):
         fail(f"{path}: the agent takes {agent.obs_dim} observation dims, {checkpoint['env_id']} gives {obs_shape}")
+    if act_shape != (agent.act_dim,):
+        fail(f"{path}: the agent gives {agent.act_dim} action dims, {checkpoint['env_id']} takes {act_shape}")
     return agent, checkpoint
 
 
@@ -147,7 +154,8 @@ def attack_observation(kind, agent, obs_raw, state, start, radius, steps=10, noi
     if kind == "random":
         return obs_raw + (torch.rand(obs_raw.shape, generator=generator) * 2 - 1) * radius
     if kind == "gaussian":
-        return obs_raw + torch.max(torch.min(torch.randn(obs_raw.shape, generator=generator) * noise_std, radius), -radius)
+        noise = torch.randn(obs_raw.shape, generator=generator) * noise_std
+        return obs_raw + torch.max(torch.min(noise, radius), -radius)
     if kind == "fgsm":
         with torch.enable_grad():
             x = obs_raw.clone().requires_grad_(True)
@@ -358,14 +366,15 @@ def print_tables(report):
         print(f"| {path} | {setting} | {r['eps']:g} | {r['mean']:.2f} ± {r['std']:.2f} | {r['best']:.2f} | "
               f"{r['worst']:.2f} | {acc} |")
     if any(r["detection"] for _, r in rows):
-        print("\n| checkpoint | attack | eps | precision | recall | F1 | FPR | ROC-AUC | calibrated recall | calibrated FPR "
-              "| oracle TPR@1%FPR | oracle TPR@5%FPR | delay (steps) | missed runs |")
+        print("\n| checkpoint | attack | eps | precision | recall | F1 | FPR | ROC-AUC | calibrated recall "
+              "| calibrated FPR | oracle TPR@1%FPR | oracle TPR@5%FPR | delay (steps) | missed runs |")
         print("| --- |" + " --- |" * 13)
         for path, r in rows:
             d = r["detection"]
             if d:
                 cal = d["calibrated"] or {}
-                print(f"| {path} | {r['attack']} | {r['eps']:g} | {fmt(d['precision'], True)} | {fmt(d['recall'], True)} | "
+                print(f"| {path} | {r['attack']} | {r['eps']:g} | {fmt(d['precision'], True)} | "
+                      f"{fmt(d['recall'], True)} | "
                       f"{fmt(d['f1'], True)} | {fmt(d['false_positive_rate'], True)} | {fmt(d['roc_auc'])} | "
                       f"{fmt(cal.get('recall'), True)} | {fmt(cal.get('false_positive_rate'), True)} | "
                       f"{fmt(d['oracle_tpr_at_1pct_fpr'], True)} | {fmt(d['oracle_tpr_at_5pct_fpr'], True)} | "

@@ -3,11 +3,14 @@
 # Paper: "TRIDENT: Integrating Predictive Residual Detection into Recurrent PPO for Adversarial
 # Robustness" (Gade et al.); the specification is Algorithm 1 in its Appendix A.2 ("Alg. 1 l.N" below).
 # A copy of trident_ppo_lstm.py changed only where the ablation differs: `diff` the two files to see it.
+import contextlib
+import io
 import math
 import os
 import random
 import sys
 import time
+import warnings
 from dataclasses import asdict, dataclass
 from typing import Literal, Optional
 
@@ -46,6 +49,9 @@ class Args:
     """write the checkpoint runs/<run_name>/trident.pt"""
     checkpoint_every: int = 10
     """also write the checkpoint every N iterations (0: only at the end)"""
+    resume: Optional[str] = None
+    """a checkpoint to go on from (its run folder, flags, optimizer, normalizers, random states and iteration; the
+    envs' own state is not saved, so a resumed run starts new episodes); other flags are ignored"""
 
     # Algorithm specific arguments
     env_id: str = "HalfCheetah-v5"
@@ -114,6 +120,20 @@ def fail(message):
     sys.exit(2)
 
 
+def parse_args():
+    """tyro.cli(Args), with a parse error (a wrong type, an unknown flag) cut from tyro's box to its first line."""
+    box = io.StringIO()
+    try:
+        with contextlib.redirect_stderr(box):
+            return tyro.cli(Args)
+    except SystemExit as e:
+        lines = [line.strip(" │╭╮╰╯─") for line in box.getvalue().splitlines()]
+        if e.code and any(lines[1:]):
+            fail(next(line for line in lines[1:] if line))
+        sys.stderr.write(box.getvalue())
+        raise
+
+
 def check_args(args):
     if not (math.isfinite(args.eps) and args.eps >= 0):  # also refuses nan and inf
         fail(f"--eps must be a finite number >= 0, got {args.eps}")
@@ -130,8 +150,16 @@ def check_args(args):
              f"(num_envs * num_steps / seq_len)")
     if args.total_timesteps < args.num_envs * args.num_steps:
         fail(f"--total-timesteps {args.total_timesteps} is less than one rollout ({args.num_envs * args.num_steps})")
-    if not (args.learning_rate > 0 and args.max_grad_norm > 0) or args.checkpoint_every < 0:
-        fail("--learning-rate and --max-grad-norm must be > 0, --checkpoint-every >= 0")
+    positive = ("learning_rate", "max_grad_norm", "clip_coef")
+    non_negative = ("ent_coef", "vf_coef")
+    for name in positive + non_negative:
+        value, bound = getattr(args, name), "> 0" if name in positive else ">= 0"
+        if not (math.isfinite(value) and (value > 0 if name in positive else value >= 0)):
+            fail(f"--{name.replace('_', '-')} must be a finite number {bound}, got {value}")
+    if not math.isfinite(args.log_std_init) or (args.target_kl is not None and not args.target_kl > 0):
+        fail(f"--log-std-init must be finite and --target-kl > 0, got {args.log_std_init} and {args.target_kl}")
+    if args.checkpoint_every < 0:
+        fail(f"--checkpoint-every must be >= 0, got {args.checkpoint_every}")
     if not (0 <= args.gamma <= 1 and 0 <= args.gae_lambda <= 1):
         fail("--gamma and --gae-lambda must be in [0, 1]")
 
@@ -139,7 +167,9 @@ def check_args(args):
 def check_env(env_id):
     """Fail with one line on an unknown env id or spaces TRIDENT cannot handle."""
     try:
-        env = gym.make(env_id)
+        with warnings.catch_warnings():  # a deprecation warning would make the one line two
+            warnings.simplefilter("ignore")
+            env = gym.make(env_id)
     except Exception as e:  # gymnasium raises several error types for a bad id
         fail(f"--env-id {env_id!r} cannot be made: {e}")
     obs_space, act_space = env.observation_space, env.action_space
@@ -302,8 +332,9 @@ def evaluate_sequences(agent, unroll, obs_norm, starts, actions, init_state):
     return features, dist.log_prob(actions).sum(-1), dist.entropy().sum(-1), agent.get_value(features)
 
 
-def save_checkpoint(path, agent, args, global_step, iteration):
-    """Atomic: write a temp file then rename, so a crash leaves the last good checkpoint."""
+def save_checkpoint(path, agent, args, global_step, iteration, resume=None):
+    """Atomic: write a temp file then rename, so a crash leaves the last good checkpoint. resume: what --resume
+    needs besides the agent (optimizer, reward normalizer, random states)."""
     import mujoco
 
     checkpoint = {
@@ -320,10 +351,43 @@ def save_checkpoint(path, agent, args, global_step, iteration):
                      "mujoco": str(mujoco.__version__), "numpy": str(np.__version__), "python": sys.version.split()[0]},
         "global_step": global_step,
         "iteration": iteration,
+        "resume": resume,
     }
     tmp = f"{path}.tmp"
     torch.save(checkpoint, tmp)
     os.replace(tmp, path)
+
+
+def resume_state(optimizer, envs, attack_rng):
+    """What --resume restores besides the agent, as tensors and plain values (weights_only=True reads them)."""
+    reward_rms = envs.env.return_rms  # ClipReward(NormalizeReward(...)): the reward scaling's running variance
+    numpy_state = np.random.get_state()
+    return {"optimizer": optimizer.state_dict(),
+            "reward_rms": {key: float(getattr(reward_rms, key)) for key in ("mean", "var", "count")},
+            "torch_rng": torch.get_rng_state(), "python_rng": list(random.getstate()[1]),
+            "numpy_rng": {"keys": torch.from_numpy(numpy_state[1].astype(np.int64)), "pos": int(numpy_state[2])},
+            "attack_rng": attack_rng.bit_generator.state}
+
+
+def restore_state(state, optimizer, envs, attack_rng):
+    optimizer.load_state_dict(state["optimizer"])
+    reward_rms = envs.env.return_rms
+    reward_rms.mean, reward_rms.var, reward_rms.count = (state["reward_rms"][k] for k in ("mean", "var", "count"))
+    torch.set_rng_state(state["torch_rng"])
+    random.setstate((3, tuple(state["python_rng"]), None))
+    np.random.set_state(("MT19937", state["numpy_rng"]["keys"].numpy().astype(np.uint32), state["numpy_rng"]["pos"]))
+    attack_rng.bit_generator.state = state["attack_rng"]
+
+
+def load_resume(path):
+    """The checkpoint --resume names, or one line and exit 2 if it cannot be resumed."""
+    try:
+        checkpoint = torch.load(path, map_location="cpu", weights_only=True)
+    except Exception as e:  # missing, truncated, corrupt, foreign
+        fail(f"--resume {path}: not a readable checkpoint ({type(e).__name__})")
+    if not isinstance(checkpoint, dict) or checkpoint.get("algo") != ALGO or not checkpoint.get("resume"):
+        fail(f"--resume {path}: not a resumable {ALGO} checkpoint")
+    return checkpoint
 
 
 def load_agent(path):
@@ -339,7 +403,10 @@ def load_agent(path):
 
 
 if __name__ == "__main__":
-    args = tyro.cli(Args)
+    args = parse_args()
+    resumed = load_resume(args.resume) if args.resume else None
+    if resumed:  # the run goes on with its own flags, in its own folder
+        args = Args(**{**resumed["args"], "resume": args.resume})
     check_args(args)
     check_env(args.env_id)
     args.batch_size = args.num_envs * args.num_steps
@@ -348,15 +415,16 @@ if __name__ == "__main__":
     args.minibatch_size = sequences_per_minibatch * args.seq_len
     args.num_iterations = args.total_timesteps // args.batch_size
     run_name = f"{args.env_id}__{args.exp_name}__{args.seed}__{int(time.time())}"
-    run_dir = os.path.join("runs", run_name)
+    run_dir = os.path.dirname(os.path.abspath(args.resume)) if resumed else os.path.join("runs", run_name)
     if args.track or args.save_model:
         os.makedirs(run_dir, exist_ok=True)
-    checkpoint_path = os.path.join(run_dir, "trident.pt")
+    checkpoint_path = args.resume if resumed else os.path.join(run_dir, "trident.pt")
     writer = None
     if args.track:
         from torch.utils.tensorboard import SummaryWriter
 
-        writer = SummaryWriter(run_dir)
+        purge_step = resumed["global_step"] + 1 if resumed else None  # drop the events logged after the checkpoint
+        writer = SummaryWriter(run_dir, purge_step=purge_step)
         table = "\n".join(f"|{key}|{value}|" for key, value in vars(args).items())
         writer.add_text("hyperparameters", f"|param|value|\n|-|-|\n{table}")
 
@@ -402,16 +470,21 @@ if __name__ == "__main__":
         return x.reshape(args.seq_len, num_sequences, *x.shape[3:])
 
     # TRY NOT TO MODIFY: start the game
-    global_step = 0
-    start_time = time.time()
+    global_step, start_iteration = 0, 1
+    if resumed:
+        agent.load_state_dict(resumed["state_dict"])
+        restore_state(resumed["resume"], optimizer, envs, attack_rng)
+        global_step, start_iteration = resumed["global_step"], resumed["iteration"] + 1
+    start_time, start_step = time.time(), global_step
     rollout_seconds = update_seconds = 0.0
-    next_obs_np, _ = envs.reset(seed=[args.seed + i for i in range(args.num_envs)])
+    first_seed = args.seed + (start_iteration - 1) * args.num_envs  # a resumed run starts new episodes
+    next_obs_np, _ = envs.reset(seed=[first_seed + i for i in range(args.num_envs)])
     next_obs = torch.as_tensor(next_obs_np, dtype=torch.float32, device=device)
     next_start = torch.ones(args.num_envs, device=device)
     lstm_state = agent.zero_state(args.num_envs)  # h_0 = 0 (Alg. 1 l.3)
     episodic_returns = []
 
-    for iteration in range(1, args.num_iterations + 1):  # Alg. 1 l.2
+    for iteration in range(start_iteration, args.num_iterations + 1):  # Alg. 1 l.2
         if args.anneal_lr:
             frac = 1.0 - (iteration - 1.0) / args.num_iterations
             optimizer.param_groups[0]["lr"] = frac * args.learning_rate
@@ -530,7 +603,7 @@ if __name__ == "__main__":
         y_pred, y_true = b_values.flatten().cpu().numpy(), b_returns.flatten().cpu().numpy()
         var_y = np.var(y_true)
         explained_var = np.nan if var_y == 0 else 1 - np.var(y_true - y_pred) / var_y
-        sps = int(global_step / (time.time() - start_time))
+        sps = int((global_step - start_step) / (time.time() - start_time))
         recent_return = np.mean(episodic_returns[-10:]) if episodic_returns else float("nan")
 
         # TRY NOT TO MODIFY: record rewards for plotting purposes
@@ -549,10 +622,12 @@ if __name__ == "__main__":
               flush=True)
 
         if args.save_model and args.checkpoint_every and iteration % args.checkpoint_every == 0:
-            save_checkpoint(checkpoint_path, agent, args, global_step, iteration)
+            save_checkpoint(checkpoint_path, agent, args, global_step, iteration,
+                            resume_state(optimizer, envs, attack_rng))
 
     if args.save_model:
-        save_checkpoint(checkpoint_path, agent, args, global_step, args.num_iterations)
+        save_checkpoint(checkpoint_path, agent, args, global_step, args.num_iterations,
+                        resume_state(optimizer, envs, attack_rng))
         print(f"model saved to {checkpoint_path}")
     print(f"seconds: rollout {rollout_seconds:.2f} update {update_seconds:.2f} total {time.time() - start_time:.2f}")
     envs.close()

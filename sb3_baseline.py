@@ -2,11 +2,16 @@
 # hyperparameters and VecNormalize, trained clean (no attack). eval.py attacks it with the same FGSM as TRIDENT,
 # through its normalization and its own value network, via load_agent below.
 # Hyperparameters: rl-baselines3-zoo hyperparams/ppo.yml, HalfCheetah-v4 entry (../shared/reference/anchors.md).
+import contextlib
+import io
 import math
 import os
+import random
 import sys
 import time
+import warnings
 from dataclasses import asdict, dataclass
+from typing import Optional
 
 import gymnasium as gym
 import numpy as np
@@ -39,6 +44,9 @@ class Args:
     """also write the checkpoints every N env steps (0: only at the end)"""
     progress: bool = True
     """show SB3's progress bar"""
+    resume: Optional[str] = None
+    """a sb3_baseline.pt to go on from (its run folder, flags, optimizer, normalizer and random states; the env's
+    own state is not saved, so a resumed run starts a new episode); other flags are ignored"""
 
 
 def fail(message):
@@ -47,13 +55,29 @@ def fail(message):
     sys.exit(2)
 
 
+def parse_args():
+    """tyro.cli(Args), with a parse error (a wrong type, an unknown flag) cut from tyro's box to its first line."""
+    box = io.StringIO()
+    try:
+        with contextlib.redirect_stderr(box):
+            return tyro.cli(Args)
+    except SystemExit as e:
+        lines = [line.strip(" │╭╮╰╯─") for line in box.getvalue().splitlines()]
+        if e.code and any(lines[1:]):
+            fail(next(line for line in lines[1:] if line))
+        sys.stderr.write(box.getvalue())
+        raise
+
+
 def check_args(args):
     if args.total_timesteps < ZOO["n_steps"]:
         fail(f"--total-timesteps {args.total_timesteps} is less than one rollout ({ZOO['n_steps']})")
     if args.threads < 1 or args.checkpoint_every < 0:
         fail(f"--threads must be >= 1 and --checkpoint-every >= 0, got {args.threads} and {args.checkpoint_every}")
     try:
-        env = gym.make(args.env_id)
+        with warnings.catch_warnings():  # a deprecation warning would make the one line two
+            warnings.simplefilter("ignore")
+            env = gym.make(args.env_id)
     except Exception as e:  # gymnasium raises several error types for a bad id
         fail(f"--env-id {args.env_id!r} cannot be made: {e}")
     obs_space, act_space = env.observation_space, env.action_space
@@ -93,7 +117,8 @@ class Agent(nn.Module):
 
 
 def save_checkpoint(path, model, vec_normalize, args, global_step):
-    """Atomic (temp file, then rename). Tensors and plain values only: torch.load(..., weights_only=True) reads it."""
+    """Atomic (temp file, then rename). Tensors and plain values only: torch.load(..., weights_only=True) reads it.
+    Holds what --resume needs: the optimizer, both normalizers and the random states."""
     import mujoco
     import stable_baselines3
 
@@ -115,10 +140,42 @@ def save_checkpoint(path, model, vec_normalize, args, global_step):
                      "mujoco": str(mujoco.__version__), "stable_baselines3": str(stable_baselines3.__version__),
                      "numpy": str(np.__version__)},
         "global_step": int(global_step),
+        "resume": {"optimizer": model.policy.optimizer.state_dict(),
+                   "ret_rms": {k: float(getattr(vec_normalize.ret_rms, k)) for k in ("mean", "var", "count")},
+                   "torch_rng": torch.get_rng_state(), "python_rng": list(random.getstate()[1]),
+                   "numpy_rng": {"keys": torch.from_numpy(np.random.get_state()[1].astype(np.int64)),
+                                 "pos": int(np.random.get_state()[2])}},
     }
     tmp = f"{path}.tmp"
     torch.save(checkpoint, tmp)
     os.replace(tmp, path)
+
+
+def load_resume(path):
+    """The checkpoint --resume names, or one line and exit 2 if it cannot be resumed."""
+    try:
+        checkpoint = torch.load(path, map_location="cpu", weights_only=True)
+    except Exception as e:  # missing, truncated, corrupt, foreign
+        fail(f"--resume {path}: not a readable checkpoint ({type(e).__name__})")
+    if not isinstance(checkpoint, dict) or checkpoint.get("algo") != ALGO or not checkpoint.get("resume"):
+        fail(f"--resume {path}: not a resumable {ALGO} checkpoint")
+    return checkpoint
+
+
+def restore(checkpoint, model, vec_normalize):
+    """The policy, its optimizer, both normalizers, the step count and the random states of a checkpoint."""
+    state = checkpoint["resume"]
+    model.policy.load_state_dict(checkpoint["state_dict"])
+    model.policy.optimizer.load_state_dict(state["optimizer"])
+    rms = checkpoint["obs_rms"]
+    vec_normalize.obs_rms.mean, vec_normalize.obs_rms.var = rms["mean"].double().numpy(), rms["var"].double().numpy()
+    vec_normalize.obs_rms.count = rms["count"]
+    for key in ("mean", "var", "count"):
+        setattr(vec_normalize.ret_rms, key, state["ret_rms"][key])
+    model.num_timesteps = checkpoint["global_step"]
+    torch.set_rng_state(state["torch_rng"])
+    random.setstate((3, tuple(state["python_rng"]), None))
+    np.random.set_state(("MT19937", state["numpy_rng"]["keys"].numpy().astype(np.uint32), state["numpy_rng"]["pos"]))
 
 
 def load_agent(path):
@@ -140,7 +197,10 @@ def load_agent(path):
 
 
 if __name__ == "__main__":
-    args = tyro.cli(Args)
+    args = parse_args()
+    resumed = load_resume(args.resume) if args.resume else None
+    if resumed:  # the run goes on with its own flags, in its own folder
+        args = Args(**{**resumed["args"], "resume": args.resume})
     check_args(args)
     from stable_baselines3 import PPO
     from stable_baselines3.common.callbacks import BaseCallback
@@ -149,15 +209,20 @@ if __name__ == "__main__":
     from stable_baselines3.common.vec_env import VecNormalize
 
     run_name = f"{args.env_id}__{args.exp_name}__{args.seed}__{int(time.time())}"
-    run_dir = os.path.join(args.output_dir, run_name)
+    run_dir = os.path.dirname(os.path.abspath(args.resume)) if resumed else os.path.join(args.output_dir, run_name)
     os.makedirs(run_dir, exist_ok=True)
-    checkpoint_path = os.path.join(run_dir, f"{ALGO}.pt")
+    checkpoint_path = args.resume if resumed else os.path.join(run_dir, f"{ALGO}.pt")
     torch.set_num_threads(args.threads)
 
     # env setup: one env, VecNormalize on observations and rewards (the Zoo's normalize: true, its gamma)
     envs = VecNormalize(make_vec_env(args.env_id, n_envs=1, seed=args.seed), gamma=ZOO["gamma"])
     model = PPO("MlpPolicy", envs, policy_kwargs={**POLICY, "activation_fn": nn.ReLU}, seed=args.seed, device="cpu",
                 verbose=0, **ZOO)
+    if resumed:
+        restore(resumed, model, envs)
+        from torch.utils.tensorboard import SummaryWriter
+
+        SummaryWriter(run_dir, purge_step=model.num_timesteps + 1).close()  # drop events logged after the checkpoint
     model.set_logger(configure(run_dir, ["tensorboard"]))  # runs/<run_name>/events.out.tfevents.*
 
     class SaveEvery(BaseCallback):
@@ -168,15 +233,16 @@ if __name__ == "__main__":
                 save_checkpoint(checkpoint_path, model, envs, args, self.num_timesteps)
             return True
 
-    start_time = time.time()
-    model.learn(total_timesteps=args.total_timesteps, callback=SaveEvery(), progress_bar=args.progress)
+    start_time, start_step = time.time(), model.num_timesteps
+    model.learn(total_timesteps=args.total_timesteps - start_step, callback=SaveEvery(), progress_bar=args.progress,
+                reset_num_timesteps=not resumed)
     seconds = time.time() - start_time
     model.save(os.path.join(run_dir, "model.zip"))  # SB3's own files, for SB3 users
     envs.save(os.path.join(run_dir, "vecnormalize.pkl"))
     save_checkpoint(checkpoint_path, model, envs, args, model.num_timesteps)
     returns = [info["r"] for info in model.ep_info_buffer]
     recent = np.mean(returns[-10:]) if returns else math.nan
-    sps = int(model.num_timesteps / seconds)
+    sps = int((model.num_timesteps - start_step) / seconds)
     print(f"step {model.num_timesteps} return {recent:.1f} SPS {sps} seconds {seconds:.2f}")
     print(f"model saved to {checkpoint_path}")
     envs.close()

@@ -35,7 +35,9 @@ def test_smoke_run_writes_a_checkpoint_and_tensorboard_events(tmp_path):
     [
         (["--eps", "-0.1"], "--eps must be a finite number >= 0"),
         (["--eps", "nan"], "--eps must be a finite number >= 0"),
-        (["--learning-rate", "nan"], "--learning-rate and --max-grad-norm must be > 0"),
+        (["--learning-rate", "nan"], "--learning-rate must be a finite number > 0, got nan"),
+        (["--max-grad-norm", "inf"], "--max-grad-norm must be a finite number > 0, got inf"),
+        (["--ent-coef", "-0.1"], "--ent-coef must be a finite number >= 0"),
         (["--p-attack", "1.5"], "--p-attack must be in [0, 1]"),
         (["--seq-len", "30"], "--seq-len 30 must divide --num-steps 256"),
         (["--num-minibatches", "3"], "--num-minibatches 3 must divide"),
