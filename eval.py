@@ -418,9 +418,9 @@ def main(args):
                 r = evaluate(agent, checkpoint["env_id"], kind, args.episodes, eps, p_attack, space, args.attack_steps,
                              noise_std, args.num_envs, args.seed, threshold, args.kappa, args.progress)
                 entry["results"].append(r)
-                acc = r["detection"]["accuracy"] if r["detection"] else None
-                print(f"{path} {kind} eps {eps:g}: return {r['mean']:.1f} ± {r['std']:.1f}, detection acc. "
-                      f"{fmt(acc, True)}, {r['episodes']} episodes in {r['seconds']:.0f} s", flush=True)
+                acc = fmt(r["detection"]["accuracy"], True) if r["detection"] else "- (no detector)"
+                print(f"{path} {kind} eps {eps:g}: return {r['mean']:.1f} ± {r['std']:.1f}, detection acc. {acc}, "
+                      f"{r['episodes']} episodes in {r['seconds']:.0f} s", flush=True)
         report["checkpoints"].append(entry)
     print_tables(report)
     if args.json:
