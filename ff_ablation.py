@@ -439,6 +439,11 @@ if __name__ == "__main__":
 
     agent = Agent(obs_dim, act_dim, args.hidden, args.log_std_init).to(device)  # Alg. 1 l.1
     optimizer = torch.optim.Adam(agent.parameters(), lr=args.learning_rate, eps=1e-5, fused=True)  # one kernel per step
+    global_step, start_iteration = 0, 1
+    if resumed:  # the agent, optimizer, normalizers and random states where the checkpoint left them
+        agent.load_state_dict(resumed["state_dict"])
+        restore_state(resumed["resume"], optimizer, envs, attack_rng)
+        global_step, start_iteration = resumed["global_step"], resumed["iteration"] + 1
     # ALGO Logic: storage setup. Convention: starts[t] = 1 when obs[t] is the first observation of an
     # episode (the previous one ended at t - 1, by termination or by truncation). A truncated episode is
     # not terminal: its step reward gets gamma * V(final_obs) added, so GAE may then cut at the boundary.
@@ -450,11 +455,6 @@ if __name__ == "__main__":
     rollout_features = torch.zeros((args.num_steps, args.num_envs, args.hidden), device=device)  # Phi_t
 
     # TRY NOT TO MODIFY: start the game
-    global_step, start_iteration = 0, 1
-    if resumed:
-        agent.load_state_dict(resumed["state_dict"])
-        restore_state(resumed["resume"], optimizer, envs, attack_rng)
-        global_step, start_iteration = resumed["global_step"], resumed["iteration"] + 1
     start_time, start_step = time.time(), global_step
     rollout_seconds = update_seconds = 0.0
     first_seed = args.seed + (start_iteration - 1) * args.num_envs  # a resumed run starts new episodes

@@ -475,6 +475,11 @@ if __name__ == "__main__":
 
     agent = Agent(obs_dim, act_dim, args.hidden, args.log_std_init).to(device)  # Alg. 1 l.1
     optimizer = torch.optim.Adam(agent.parameters(), lr=args.learning_rate, eps=1e-5, fused=True)  # one kernel per step
+    global_step, start_iteration = 0, 1
+    if resumed:  # the agent, optimizer, normalizers and random states where the checkpoint left them
+        agent.load_state_dict(resumed["state_dict"])
+        restore_state(resumed["resume"], optimizer, envs, attack_rng)
+        global_step, start_iteration = resumed["global_step"], resumed["iteration"] + 1
     # The rollout step and the unroll the loop runs: the functions above, or accel/'s faster ones where they
     # give the same numbers on this agent (accel checks that now, and prints one line where it steps aside).
     step_fn, unroll_fn = rollout_step, Agent.unroll
@@ -502,11 +507,6 @@ if __name__ == "__main__":
         return x.reshape(args.seq_len, num_sequences, *x.shape[3:])
 
     # TRY NOT TO MODIFY: start the game
-    global_step, start_iteration = 0, 1
-    if resumed:
-        agent.load_state_dict(resumed["state_dict"])
-        restore_state(resumed["resume"], optimizer, envs, attack_rng)
-        global_step, start_iteration = resumed["global_step"], resumed["iteration"] + 1
     start_time, start_step = time.time(), global_step
     rollout_seconds = update_seconds = 0.0
     first_seed = args.seed + (start_iteration - 1) * args.num_envs  # a resumed run starts new episodes
