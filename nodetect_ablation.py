@@ -387,6 +387,8 @@ def load_resume(path):
         fail(f"--resume {path}: not a readable checkpoint ({type(e).__name__})")
     if not isinstance(checkpoint, dict) or checkpoint.get("algo") != ALGO or not checkpoint.get("resume"):
         fail(f"--resume {path}: not a resumable {ALGO} checkpoint")
+    if not isinstance(checkpoint.get("args"), dict) or not set(checkpoint["args"]) <= set(Args.__dataclass_fields__):
+        fail(f"--resume {path}: its args are not this script's flags")
     return checkpoint
 
 
@@ -447,9 +449,12 @@ if __name__ == "__main__":
     optimizer = torch.optim.Adam(agent.parameters(), lr=args.learning_rate, eps=1e-5, fused=True)  # one kernel per step
     global_step, start_iteration = 0, 1
     if resumed:  # the agent, optimizer, normalizers and random states where the checkpoint left them
-        agent.load_state_dict(resumed["state_dict"])
-        restore_state(resumed["resume"], optimizer, envs, attack_rng)
-        global_step, start_iteration = resumed["global_step"], resumed["iteration"] + 1
+        try:
+            agent.load_state_dict(resumed["state_dict"])
+            restore_state(resumed["resume"], optimizer, envs, attack_rng)
+            global_step, start_iteration = resumed["global_step"], resumed["iteration"] + 1
+        except (KeyError, ValueError, TypeError, RuntimeError) as e:
+            fail(f"--resume {args.resume}: does not fit this agent ({type(e).__name__})")
     # The rollout step and the unroll the loop runs: the functions above, or accel/'s faster ones where they
     # give the same numbers on this agent (accel checks that now, and prints one line where it steps aside).
     step_fn, unroll_fn = rollout_step, Agent.unroll

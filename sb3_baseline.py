@@ -159,6 +159,8 @@ def load_resume(path):
         fail(f"--resume {path}: not a readable checkpoint ({type(e).__name__})")
     if not isinstance(checkpoint, dict) or checkpoint.get("algo") != ALGO or not checkpoint.get("resume"):
         fail(f"--resume {path}: not a resumable {ALGO} checkpoint")
+    if not isinstance(checkpoint.get("args"), dict) or not set(checkpoint["args"]) <= set(Args.__dataclass_fields__):
+        fail(f"--resume {path}: its args are not this script's flags")
     return checkpoint
 
 
@@ -219,7 +221,10 @@ if __name__ == "__main__":
     model = PPO("MlpPolicy", envs, policy_kwargs={**POLICY, "activation_fn": nn.ReLU}, seed=args.seed, device="cpu",
                 verbose=0, **ZOO)
     if resumed:
-        restore(resumed, model, envs)
+        try:
+            restore(resumed, model, envs)
+        except (KeyError, ValueError, TypeError, RuntimeError) as e:
+            fail(f"--resume {args.resume}: does not fit this model ({type(e).__name__})")
         from torch.utils.tensorboard import SummaryWriter
 
         SummaryWriter(run_dir, purge_step=model.num_timesteps + 1).close()  # drop events logged after the checkpoint

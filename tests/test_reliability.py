@@ -251,3 +251,21 @@ def test_eval_refuses_every_damaged_checkpoint_in_one_line(real_checkpoint, corr
         eval_py.load(str(path))
     err = capsys.readouterr().err
     assert exit_info.value.code == 2 and len(err.strip().splitlines()) == 1 and "Traceback" not in err, err
+
+
+@pytest.mark.parametrize("edit, message", [
+    (lambda c: c["args"].update(no_such_flag=1), "its args are not this script's flags"),
+    (lambda c: c["state_dict"].pop("critic.0.weight"), "does not fit this agent"),
+    (lambda c: c["resume"].pop("optimizer"), "does not fit this agent"),
+])
+def test_a_readable_checkpoint_that_does_not_fit_is_refused_in_one_line(edit, message, tmp_path):
+    subprocess.run([sys.executable, script("trident_ppo_lstm.py"), *TINY["trident_ppo_lstm"], "--total-timesteps",
+                    "128"], cwd=tmp_path, capture_output=True, timeout=300, check=True)
+    (path,) = glob.glob(str(tmp_path / "runs" / "*" / "trident.pt"))
+    checkpoint = torch.load(path, weights_only=True)
+    edit(checkpoint)
+    torch.save(checkpoint, tmp_path / "edited.pt")
+    result = subprocess.run([sys.executable, script("trident_ppo_lstm.py"), "--resume", str(tmp_path / "edited.pt")],
+                            cwd=tmp_path, capture_output=True, text=True, timeout=300)
+    assert result.returncode == 2 and message in result.stderr and "Traceback" not in result.stderr, result.stderr
+    assert len(result.stderr.strip().splitlines()) == 1
