@@ -164,8 +164,9 @@ def check_args(args):
         value, bound = getattr(args, name), "> 0" if name in positive else ">= 0"
         if not (math.isfinite(value) and (value > 0 if name in positive else value >= 0)):
             fail(f"--{name.replace('_', '-')} must be a finite number {bound}, got {value}")
-    if not math.isfinite(args.log_std_init) or (args.target_kl is not None and not args.target_kl > 0):
-        fail(f"--log-std-init must be finite and --target-kl > 0, got {args.log_std_init} and {args.target_kl}")
+    if not math.isfinite(args.log_std_init) or not (args.target_kl is None or 0 < args.target_kl < math.inf):
+        fail(f"--log-std-init and --target-kl must be finite, --target-kl > 0, got {args.log_std_init} and "
+             f"{args.target_kl}")
     if args.checkpoint_every < 0:
         fail(f"--checkpoint-every must be >= 0, got {args.checkpoint_every}")
     if not (0 <= args.gamma <= 1 and 0 <= args.gae_lambda <= 1 and 0 <= args.focal_alpha <= 1):

@@ -1,6 +1,5 @@
 import glob
 import json
-import os
 import subprocess
 import sys
 

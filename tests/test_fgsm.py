@@ -1,4 +1,3 @@
-import pytest
 import torch
 
 from trident_ppo_lstm import Agent, fgsm_attack, rollout_step
