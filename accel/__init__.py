@@ -73,19 +73,21 @@ def load_library():
         os.makedirs(cache, exist_ok=True)
         with tempfile.TemporaryDirectory(dir=cache) as tmp:
             source = os.path.join(HERE, "rollout_step.c")
-            subprocess.run(["gcc", *CFLAGS, "-shared", source, "-o", f"{tmp}/k.so", "-lm"], check=True, capture_output=True)
+            command = ["gcc", *CFLAGS, "-shared", source, "-o", f"{tmp}/k.so", "-lm"]
+            subprocess.run(command, check=True, capture_output=True)
             os.replace(f"{tmp}/k.so", library)  # atomic: a concurrent run sees no half-written library
     lib = ctypes.CDLL(library)
     lib.rollout_step.restype = None
-    lib.rollout_step.argtypes = ([ctypes.c_int] * 4 + [ctypes.c_void_p] * 6 + [ctypes.c_float, ctypes.c_int, ctypes.c_float]
-                                 + [ctypes.c_void_p] * 25)
+    scalars = [ctypes.c_float, ctypes.c_int, ctypes.c_float]  # eps, normalized space, clip
+    lib.rollout_step.argtypes = [ctypes.c_int] * 4 + [ctypes.c_void_p] * 6 + scalars + [ctypes.c_void_p] * 25
     lib.accel_threads.restype, lib.accel_threads.argtypes = ctypes.c_int, []
     return lib
 
 
 def layout_problem(agent):
     """None if the agent has the layout the C step reads (trident_ppo_lstm.Agent's), else what differs."""
-    lstm, critic, actor = getattr(agent, "lstm", None), getattr(agent, "critic", None), getattr(agent, "actor_mean", None)
+    lstm, critic = getattr(agent, "lstm", None), getattr(agent, "critic", None)
+    actor = getattr(agent, "actor_mean", None)
     if not (type(lstm) is nn.LSTM and lstm.num_layers == 1 and not lstm.bidirectional and lstm.bias
             and not lstm.batch_first and lstm.proj_size == 0):
         return "agent.lstm is not a one-layer nn.LSTM with biases"
@@ -93,7 +95,8 @@ def layout_problem(agent):
     if kinds(critic) != [nn.Linear, nn.Tanh, nn.Linear]:
         return f"agent.critic is not Linear-Tanh-Linear ({kinds(critic) and [k.__name__ for k in kinds(critic)]})"
     if kinds(actor) != [nn.Linear, nn.Tanh, nn.Linear, nn.Tanh]:
-        return f"agent.actor_mean is not Linear-Tanh-Linear-Tanh ({kinds(actor) and [k.__name__ for k in kinds(actor)]})"
+        names = kinds(actor) and [k.__name__ for k in kinds(actor)]
+        return f"agent.actor_mean is not Linear-Tanh-Linear-Tanh ({names})"
     if any(p.dtype != torch.float32 for p in agent.parameters()) or agent.obs_mean.dtype != torch.float32:
         return "the agent is not float32"
     return None
@@ -116,7 +119,8 @@ class RolloutStep:
     runs from then on (a weight change neither signal saw, say through .data, cannot go unnoticed)."""
 
     def __init__(self, lib, agent, num_envs, eps, attack_space, readable_step=None):
-        self.lib, self.agent, self.num_envs, self.eps, self.attack_space = lib, agent, num_envs, float(eps), attack_space
+        self.lib, self.agent, self.num_envs = lib, agent, num_envs
+        self.eps, self.attack_space = float(eps), attack_space
         self.work = torch.empty(num_envs * (20 * agent.hidden + 2 * agent.obs_dim))
         self.params, self.versions, self.prepared_at = list(agent.parameters()), None, None
         self.readable_step, self.calls, self.fallen_back = readable_step, 0, False
@@ -185,7 +189,8 @@ class RolloutStep:
         hidden, act_dim = agent.hidden, agent.act_dim
         seen, norm, clean = (torch.empty(num_envs, obs_dim) for _ in range(3))
         h, c = torch.empty(1, num_envs, hidden), torch.empty(1, num_envs, hidden)
-        features, mean, action = torch.empty(num_envs, hidden), torch.empty(num_envs, act_dim), torch.empty(num_envs, act_dim)
+        features = torch.empty(num_envs, hidden)
+        mean, action = torch.empty(num_envs, act_dim), torch.empty(num_envs, act_dim)
         self.lib.rollout_step(num_envs, obs_dim, hidden, act_dim, obs_raw.data_ptr(), h_in.data_ptr(), c_in.data_ptr(),
                               episode_start.data_ptr(), attack_mask.data_ptr(), noise.data_ptr(), self.eps,
                               int(self.attack_space == "normalized"), agent.clip_obs, *fixed_ptrs, seen.data_ptr(),
@@ -307,7 +312,8 @@ def attach(agent, rollout_step, unroll, num_envs, eps, attack_space):
         else:
             difference = step_difference(agent, rollout_step, lib, num_envs, eps if eps > 0 else 0.15)
             if difference:
-                say(f"refused the C rollout step: {difference} from the script's rollout_step; running the readable one")
+                say(f"refused the C rollout step: {difference} from the script's rollout_step; running the readable "
+                    "one")
             else:
                 step_fn = RolloutStep(lib, agent, num_envs, eps, attack_space, readable_step=rollout_step)
                 used.append("the C rollout step")
