@@ -156,7 +156,7 @@ class RolloutStep:
         """None if this step (with the packed weights it would use now) and the script's give the same outputs
         on these inputs, each on its own copy of the agent's statistics."""
         reference, fast = copy.deepcopy(self.agent), copy.deepcopy(self.agent)
-        if self.versions is None or self.stale():
+        if self.stale():
             self.prepare()
         pointers = [fast.obs_mean.data_ptr(), fast.obs_var.data_ptr(), fast.obs_count.data_ptr(), *self.fixed_ptrs[3:]]
         with torch.random.fork_rng():
@@ -168,6 +168,7 @@ class RolloutStep:
         return outputs_difference(got, expected, fast, reference)
 
     def stale(self):
+        """True before the first prepare(), after any optimizer step since, or after an in-place weight edit."""
         return self.prepared_at != optimizer_steps or [p._version for p in self.params] != self.versions
 
     @torch.no_grad()
@@ -176,7 +177,7 @@ class RolloutStep:
         own, packed again first where they may be stale)."""
         agent = self.agent
         if fixed_ptrs is None:
-            if self.versions is None or self.stale():
+            if self.stale():
                 self.prepare()
             fixed_ptrs = self.fixed_ptrs
         num_envs, obs_dim = obs_raw.shape
@@ -254,8 +255,8 @@ def outputs_difference(got, expected, fast, reference):
 
 
 def step_difference(agent, readable_step, lib, num_envs, eps):
-    """The largest gap between the script's rollout_step and the C step on copies of the live agent, over both
-    attack spaces, or a string naming the first output that differs beyond float tolerance."""
+    """None if the script's rollout_step and the C step agree on copies of the live agent in both attack spaces,
+    else a string naming the first output that differs beyond float tolerance."""
     generator = torch.Generator().manual_seed(0)
     for attack_space in ("raw", "normalized"):
         reference, fast = copy.deepcopy(agent), copy.deepcopy(agent)
