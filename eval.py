@@ -260,9 +260,10 @@ def attack_scale(agent, eps, noise_std, attack_space):
 
 
 def run_episodes(agent, env_id, kind, episodes, seed, eps, p_attack, attack_space, steps=10, noise_std=None,
-                 num_envs=8, threshold=0.0, kappa=1.0, progress=True):
+                 num_envs=8, threshold=0.0, kappa=1.0, progress=True, record=False):
     """Episodes 0..episodes-1, episode k seeded with seed + k. Returns per episode (in index order) its return,
-    length and, where the agent has a detector, the per-step labels, logits and starts."""
+    length and, where the agent has a detector, the per-step labels, logits and starts; with record, also the
+    true observation of each step (before any attack) as a list of arrays."""
     import gymnasium as gym
     from tqdm import tqdm
 
@@ -284,7 +285,7 @@ def run_episodes(agent, env_id, kind, episodes, seed, eps, p_attack, attack_spac
         slots[e] = dict(k=k, obs=torch.as_tensor(obs, dtype=torch.float32)[None], state=agent.zero_state(1),
                         start=torch.ones(1), prev=None, mask_rng=np.random.default_rng(seed + k),
                         generator=torch.Generator().manual_seed(seed + k), ret=0.0, length=0,
-                        labels=[], logits=[], starts=[])
+                        labels=[], logits=[], starts=[], observations=[])
 
     for e in range(len(envs)):
         begin(e)
@@ -294,6 +295,8 @@ def run_episodes(agent, env_id, kind, episodes, seed, eps, p_attack, attack_spac
                 if s is None:
                     continue
                 attacked = kind != "none" and s["mask_rng"].random() < p
+                if record:
+                    s["observations"].append(s["obs"][0].numpy().copy())
                 obs_seen = s["obs"]
                 if attacked:
                     obs_seen = attack_observation(kind, agent, s["obs"], s["state"], s["start"], radius, steps, noise,
@@ -310,7 +313,8 @@ def run_episodes(agent, env_id, kind, episodes, seed, eps, p_attack, attack_spac
                 s["obs"], s["ret"], s["length"] = torch.as_tensor(obs, dtype=torch.float32)[None], s["ret"] + reward, \
                     s["length"] + 1
                 if terminated or truncated:
-                    results[s["k"]] = {key: s[key] for key in ("ret", "length", "labels", "logits", "starts")}
+                    results[s["k"]] = {key: s[key] for key in ("ret", "length", "labels", "logits", "starts",
+                                                               "observations")}
                     bar.update(1)
                     begin(e)
     bar.close()
