@@ -253,6 +253,10 @@ def launch(args, jobs):
     if not todo:
         return []
     executor = executor_for(args, Path(args.results).resolve() / args.name / "submitit")
+    if __name__ != "__main__":  # imported (by a study script): ship run_job by value, the job may not find 'sweep'
+        import cloudpickle
+
+        cloudpickle.register_pickle_by_value(sys.modules[__name__])
     pending, running, reports = list(todo), [], []
     while pending or running:
         while pending and len(running) < args.workers:
