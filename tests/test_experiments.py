@@ -1,0 +1,157 @@
+"""The sweep runner and the aggregation, on tiny real runs of the scripts (HalfCheetah-v5)."""
+import json
+import math
+import os
+import subprocess
+import sys
+from pathlib import Path
+
+import numpy as np
+import pytest
+from scipy import stats
+
+from conftest import ROOT
+
+sys.path.insert(0, os.path.join(ROOT, "experiments"))
+import aggregate  # noqa: E402
+import sweep  # noqa: E402
+
+TINY = ["num-envs=2", "num-steps=512", "seq-len=16", "num-minibatches=2", "update-epochs=1", "total-timesteps=2048"]
+TINY_FF = ["num-envs=2", "num-steps=512", "num-minibatches=2", "update-epochs=1", "total-timesteps=2048"]
+EVALS = ["quick=--attack fgsm none --episodes 2 --calibration-episodes 1",
+         "grid=--attack fgsm --episodes 1 --calibration-episodes 1 --eps 0.05 0.15"]
+
+
+def jobs(results, name, scripts, grid, seeds=(1, 2), evals=EVALS):
+    return sweep.expand(sweep.Args(name=name, scripts=scripts, seeds=list(seeds), grid=grid, evals=evals,
+                                   results=str(results)))
+
+
+@pytest.fixture(scope="module")
+def tiny_sweep(tmp_path_factory):
+    """Two arms (TRIDENT, FF ablation) x two seeds, trained and evaluated for real through run_job."""
+    results = tmp_path_factory.mktemp("sweeps")
+    todo = jobs(results, "tiny", ["trident_ppo_lstm.py"], TINY) + jobs(results, "tiny", ["ff_ablation.py"], TINY_FF)
+    reports = [sweep.run_job(job) for job in todo]
+    assert [r["status"] for r in reports] == ["complete"] * 4, reports
+    return results / "tiny", todo
+
+
+def test_the_grid_expands_to_every_combination_seed_by_seed():
+    todo = jobs("/tmp/unused", "g", ["trident_ppo_lstm.py", "ff_ablation.py"], ["update-epochs=5,10", "gamma=0.99"],
+                seeds=(3, 4))
+    assert len(todo) == 2 * 2 * 2
+    assert [(j["script"], j["flags"]["update-epochs"], j["seed"]) for j in todo[:4]] == [
+        ("trident_ppo_lstm.py", "5", 3), ("trident_ppo_lstm.py", "10", 3), ("ff_ablation.py", "5", 3),
+        ("ff_ablation.py", "10", 3)]  # every arm once per seed: ABAB
+    assert todo[0]["train"][-4:] == ["--update-epochs", "5", "--gamma", "0.99"]
+    assert todo[0]["name"] == "trident_ppo_lstm__HalfCheetah-v5__update-epochs=5_gamma=0.99__seed3"
+    assert len({j["name"] for j in todo}) == len(todo)
+
+
+@pytest.mark.parametrize("argv, message", [
+    (["--grid", "update-epochs"], "is not FLAG=V1,V2"),
+    (["--grid", "a=1", "a=2"], "names 'a' twice"),
+    (["--evals", "bad label=--episodes 2"], "is not LABEL=EVAL.PY FLAGS"),
+    (["--scripts", "nope.py"], "no script 'nope.py'"),
+    (["--workers", "0"], "must be >= 1"),
+    (["--bogus"], "Unrecognized options: --bogus"),
+])
+def test_bad_sweep_flags_give_one_line(argv, message):
+    run = subprocess.run([sys.executable, os.path.join(ROOT, "experiments", "sweep.py"), "--name", "x", "--dry-run",
+                          *argv], capture_output=True, text=True)
+    assert run.returncode == 2 and run.stderr.count("\n") == 1 and message in run.stderr, run.stderr
+
+
+def test_a_rerun_skips_complete_jobs(tiny_sweep):
+    _, todo = tiny_sweep
+    before = Path(todo[0]["folder"], "train.log").read_text()
+    assert sweep.run_job(todo[0]) == {"job": todo[0]["name"], "status": "complete", "skipped": True}
+    assert Path(todo[0]["folder"], "train.log").read_text() == before
+    assert all(sweep.state_of(job) == "complete" for job in todo)
+
+
+def test_an_interrupted_job_resumes_training_from_its_checkpoint_and_runs_only_the_missing_eval(tmp_path):
+    job = jobs(tmp_path, "resume", ["trident_ppo_lstm.py"], TINY + ["checkpoint-every=1"], seeds=(1,))[0]
+    assert sweep.run_job(job)["status"] == "complete"
+    folder = Path(job["folder"])
+    for name in ("job.json", "train.json", "eval_grid.json"):  # as if killed in training, after a checkpoint
+        (folder / name).unlink()
+    quick = (folder / "eval_quick.json").read_text()
+    assert sweep.state_of(job) == "started"
+    assert sweep.run_job(job)["status"] == "complete"
+    log = (folder / "train.log").read_text()
+    assert log.count("\n$ ") == 2 and "--resume" in log.split("\n$ ")[-1]
+    assert (folder / "eval_quick.json").read_text() == quick  # complete evaluations are kept
+    assert json.loads((folder / "train.json").read_text())["attempts"] == 2
+    assert len(list(folder.glob("runs/*"))) == 1
+
+
+def test_a_job_trained_with_other_flags_is_refused_not_mixed(tiny_sweep):
+    _, todo = tiny_sweep
+    job = dict(todo[0], train=todo[0]["train"] + ["--gamma", "0.9"])
+    (Path(job["folder"]) / "job.json").rename(Path(job["folder"]) / "job.json.keep")
+    try:
+        report = sweep.run_job(job)
+    finally:
+        (Path(job["folder"]) / "job.json.keep").rename(Path(job["folder"]) / "job.json")
+    assert report["status"] == "failed" and "trained with other flags" in report["message"]
+
+
+def test_the_submitit_local_path_runs_a_job_and_reports_a_failed_one_with_its_log(tmp_path):
+    good = jobs(tmp_path, "local", ["trident_ppo_lstm.py"], TINY, seeds=(1,), evals=[EVALS[0]])
+    bad = jobs(tmp_path, "local", ["trident_ppo_lstm.py"], TINY + ["p-attack=2"], seeds=(1,), evals=[EVALS[0]])
+    reports = sweep.launch(sweep.Args(name="local", results=str(tmp_path), workers=2), bad + good)
+    by_job = {r["job"]: r for r in reports}
+    assert by_job[good[0]["name"]]["status"] == "complete"
+    failed = by_job[bad[0]["name"]]
+    assert failed["status"] == "failed" and failed["part"] == "train"
+    assert failed["log"].endswith("train.log") and any("--p-attack must be in [0, 1]" in line for line in failed["tail"])
+    assert list((tmp_path / "local" / "submitit").glob("*_result.pkl"))  # it went through submitit
+
+
+def test_welch_t_test_matches_the_formula_on_known_inputs():
+    a, b = [4.1, 5.0, 6.2, 5.5, 4.8], [6.0, 7.5, 5.9, 8.1, 7.2]
+    va, vb = np.var(a, ddof=1) / len(a), np.var(b, ddof=1) / len(b)
+    t = (np.mean(a) - np.mean(b)) / math.sqrt(va + vb)
+    df = (va + vb) ** 2 / (va ** 2 / (len(a) - 1) + vb ** 2 / (len(b) - 1))  # Welch-Satterthwaite
+    result = aggregate.welch(a, b)
+    assert result["t"] == pytest.approx(t) and result["p"] == pytest.approx(2 * stats.t.sf(abs(t), df))
+    assert aggregate.welch([1.0], b) is None
+
+
+def test_iqm_is_the_mean_of_the_middle_half_and_its_interval_holds_it():
+    assert aggregate.iqm(np.arange(1, 9)) == pytest.approx(4.5)  # mean of 3, 4, 5, 6
+    rng = np.random.default_rng(0)
+    point, low, high = aggregate.iqm_interval([rng.normal(100 * k, 10, 50) for k in range(5)], resamples=500)
+    assert low < point < high and low > 0 and high < 400
+
+
+def test_the_aggregate_of_real_runs_matches_their_eval_files(tiny_sweep, tmp_path):
+    folder, todo = tiny_sweep
+    out = tmp_path / "table"
+    aggregate.main(aggregate.Args(sweeps=[str(folder)], out=str(out), compare=["trident_ppo_lstm:ff_ablation"],
+                                  figure3="grid", curves=True, bootstrap=200))
+    table = json.loads(Path(f"{out}.json").read_text())
+    trident = [j for j in todo if j["script"] == "trident_ppo_lstm.py"]
+    fgsm_means = [next(r["mean"] for r in json.loads((Path(j["folder"]) / "eval_quick.json").read_text())
+                       ["checkpoints"][0]["results"] if r["attack"] == "fgsm") for j in trident]
+    row = next(s for s in table["summary"] if s["arm"] == trident[0]["arm"] and s["label"] == "quick"
+               and s["attack"] == "fgsm")
+    assert row["runs"] == 2 and row["seeds"] == [1, 2]
+    assert row["mean"] == pytest.approx(np.mean(fgsm_means)) and row["std"] == pytest.approx(np.std(fgsm_means, ddof=1))
+    assert row["detection_accuracy"] is not None
+    assert len(table["runs"]) == 4 * (2 + 2)  # 4 jobs x (quick: fgsm, none; grid: two eps)
+    test = next(t for t in table["tests"] if t["label"] == "quick" and t["attack"] == "fgsm")
+    ff_means = [r["mean"] for r in table["runs"] if r["arm"].startswith("ff_ablation") and r["label"] == "quick"
+                and r["attack"] == "fgsm"]
+    assert test["return"]["p"] == pytest.approx(stats.ttest_ind(fgsm_means, ff_means, equal_var=False).pvalue)
+    assert "| trident_ppo_lstm__HalfCheetah-v5__" in Path(f"{out}.md").read_text()
+    for png in ("figure3", "curves"):
+        assert Path(f"{out}_{png}.png").stat().st_size > 10_000
+
+
+def test_aggregate_refuses_a_folder_without_complete_jobs(tmp_path):
+    run = subprocess.run([sys.executable, os.path.join(ROOT, "experiments", "aggregate.py"), str(tmp_path)],
+                         capture_output=True, text=True)
+    assert run.returncode == 2 and "no complete job" in run.stderr and run.stderr.count("\n") == 1
