@@ -35,6 +35,12 @@ class Args:
     """write <out>.json, <out>.md and the figures <out>_*.png"""
     compare: List[str] = field(default_factory=list)
     """A:B pairs of arms (an arm's name or a prefix of it, e.g. trident_ppo_lstm:ff_ablation) to t-test"""
+    only: List[str] = field(default_factory=list)
+    """keep only the arms whose name starts with one of these (default: every arm)"""
+    seeds: List[int] = field(default_factory=list)
+    """keep only these training seeds (default: every seed)"""
+    labels: List[str] = field(default_factory=list)
+    """keep only these evaluation labels (default: every label)"""
     figure3: Optional[str] = None
     """the evaluation label with the eps grid to plot (Figure 3)"""
     curves: bool = False
@@ -48,22 +54,24 @@ def fail(message):
     sys.exit(2)
 
 
-def load_runs(folders):
-    """One dict per (job, eval label, result row) of every complete job."""
+def load_runs(folders, only=(), seeds=(), labels=()):
+    """One dict per (job, eval label, result row) of every complete job, kept by arm prefix, seed and label."""
     runs = []
     for folder in folders:
         if not Path(folder).is_dir():
             fail(f"no sweep folder {folder}")
         for job_file in sorted(Path(folder).glob("*/job.json")):
             job = json.loads(job_file.read_text())
-            for label in job["evals"]:
+            if (only and not any(job["arm"].startswith(o) for o in only)) or (seeds and job["seed"] not in seeds):
+                continue
+            for label in (label for label in job["evals"] if not labels or label in labels):
                 report = json.loads((job_file.parent / f"eval_{label}.json").read_text())
                 for row in report["checkpoints"][0]["results"]:
                     row = {("eval_seed" if k == "seed" else k): v for k, v in row.items()}
                     runs.append({"arm": job["arm"], "seed": job["seed"], "label": label, "folder": str(job_file.parent),
                                  "train_seconds": job["train"]["seconds"], **row})
     if not runs:
-        fail(f"no complete job in {', '.join(folders)}")
+        fail(f"no complete job (of those kept) in {', '.join(folders)}")
     return runs
 
 
@@ -169,7 +177,7 @@ def markdown(runs, summary, tests):
             "" if s["detection_accuracy_std"] is None else f" ± {pct(s['detection_accuracy_std'])}")
         lines.append(f"| {s['arm']} | {s['label']} | {s['attack']} | {s['eps']:g} | {s['runs']} | {s['mean']:.2f} ± "
                      f"{s['std']:.2f} | {s['best_run']:.2f} | {s['worst_run']:.2f} | {s['worst_episode']:.2f} | "
-                     f"{s['iqm']:.0f}{ci} | {det} | {pct(s['false_positive_rate'])} |")
+                     f"{s['iqm']:.2f}{ci} | {det} | {pct(s['false_positive_rate'])} |")
     if tests:
         lines += ["", "## Welch's t-tests (run means)", "", "| A | B | eval | attack | eps | return: t, p | "
                   "detection: t, p |", "|---|---|---|---|---|---|---|"]
@@ -260,7 +268,7 @@ def plot_curves(runs, path, bin_steps=20_000):
 
 
 def main(args):
-    runs = load_runs(args.sweeps)
+    runs = load_runs(args.sweeps, args.only, args.seeds, args.labels)
     summary = summarize(runs, args.bootstrap)
     tests = compare(runs, args.compare)
     Path(args.out).parent.mkdir(parents=True, exist_ok=True)

@@ -152,9 +152,17 @@ def checkpoint_of(folder):
     return str(found[-1]) if found else None
 
 
+def complete(job):
+    """Trained, and every evaluation the job asks for is written (a sweep rerun with a new --evals label runs
+    only that evaluation)."""
+    folder = Path(job["folder"])
+    return (folder / "job.json").exists() and all((folder / f"eval_{label}.json").exists()
+                                                   for label, _ in job["evals"])
+
+
 def state_of(job):
     folder = Path(job["folder"])
-    if (folder / "job.json").exists():
+    if complete(job):
         return "complete"
     if (folder / "train.json").exists():
         return "trained"
@@ -183,7 +191,7 @@ def run_job(job):
             fcntl.flock(lock, fcntl.LOCK_EX | fcntl.LOCK_NB)
         except BlockingIOError:
             return {"job": job["name"], "status": "running elsewhere"}
-        if (folder / "job.json").exists():
+        if complete(job):
             return {"job": job["name"], "status": "complete", "skipped": True}
         train_record = folder / "train.json"
         if train_record.exists():
@@ -228,8 +236,8 @@ def run_job(job):
             write_json(out, report)
             os.remove(f"{out}.part")
         record = {key: job[key] for key in ("name", "arm", "script", "env_id", "seed", "flags")}
-        write_json(folder / "job.json", {**record, "train": json.loads(train_record.read_text()),
-                                         "evals": [label for label, _ in job["evals"]]})
+        labels = sorted(p.name[len("eval_"):-len(".json")] for p in folder.glob("eval_*.json"))  # every sweep's
+        write_json(folder / "job.json", {**record, "train": json.loads(train_record.read_text()), "evals": labels})
         return {"job": job["name"], "status": "complete"}
 
 
@@ -248,7 +256,7 @@ def executor_for(args, folder):
 
 def launch(args, jobs):
     """Submit the jobs through submitit, at most args.workers in flight; returns each job's report."""
-    todo = [job for job in jobs if state_of(job) != "complete"]
+    todo = [job for job in jobs if not complete(job)]
     print(f"{args.name}: {len(jobs)} jobs, {len(jobs) - len(todo)} complete, {len(todo)} to run", flush=True)
     if not todo:
         return []

@@ -71,6 +71,18 @@ def test_a_rerun_skips_complete_jobs(tiny_sweep):
     assert all(sweep.state_of(job) == "complete" for job in todo)
 
 
+def test_a_new_evaluation_label_runs_only_that_evaluation(tiny_sweep):
+    _, todo = tiny_sweep
+    folder = Path(todo[0]["folder"])
+    before = {name: (folder / name).read_text() for name in ("train.log", "eval_quick.json", "eval_grid.json")}
+    job = dict(todo[0], evals=todo[0]["evals"] + sweep.parse_evals(["extra=--attack random --episodes 1"]))
+    assert not sweep.complete(job) and sweep.complete(todo[0])
+    assert sweep.run_job(job)["status"] == "complete"
+    assert {name: (folder / name).read_text() for name in before} == before
+    assert json.loads((folder / "job.json").read_text())["evals"] == ["extra", "grid", "quick"]
+    assert json.loads((folder / "eval_extra.json").read_text())["checkpoints"][0]["results"][0]["attack"] == "random"
+
+
 def test_an_interrupted_job_resumes_training_from_its_checkpoint_and_runs_only_the_missing_eval(tmp_path):
     job = jobs(tmp_path, "resume", ["trident_ppo_lstm.py"], TINY + ["checkpoint-every=1"], seeds=(1,))[0]
     assert sweep.run_job(job)["status"] == "complete"
@@ -131,7 +143,7 @@ def test_the_aggregate_of_real_runs_matches_their_eval_files(tiny_sweep, tmp_pat
     folder, todo = tiny_sweep
     out = tmp_path / "table"
     aggregate.main(aggregate.Args(sweeps=[str(folder)], out=str(out), compare=["trident_ppo_lstm:ff_ablation"],
-                                  figure3="grid", curves=True, bootstrap=200))
+                                  labels=["quick", "grid"], figure3="grid", curves=True, bootstrap=200))
     table = json.loads(Path(f"{out}.json").read_text())
     trident = [j for j in todo if j["script"] == "trident_ppo_lstm.py"]
     fgsm_means = [next(r["mean"] for r in json.loads((Path(j["folder"]) / "eval_quick.json").read_text())
@@ -149,6 +161,12 @@ def test_the_aggregate_of_real_runs_matches_their_eval_files(tiny_sweep, tmp_pat
     assert "| trident_ppo_lstm__HalfCheetah-v5__" in Path(f"{out}.md").read_text()
     for png in ("figure3", "curves"):
         assert Path(f"{out}_{png}.png").stat().st_size > 10_000
+
+
+def test_aggregate_keeps_only_the_arms_and_seeds_asked_for(tiny_sweep):
+    folder, _ = tiny_sweep
+    runs = aggregate.load_runs([str(folder)], only=["ff_ablation"], seeds=[2], labels=["quick"])
+    assert {(r["arm"].split("__")[0], r["seed"], r["label"]) for r in runs} == {("ff_ablation", 2, "quick")}
 
 
 def test_aggregate_refuses_a_folder_without_complete_jobs(tmp_path):

@@ -1,0 +1,38 @@
+#!/usr/bin/env bash
+# The paper's tables and Figure 3, one command each; sweep flags after the name pass through to every sweep:
+#   bash experiments/reproduce.sh table1                 # here, 2 jobs at a time, 1 thread each
+#   bash experiments/reproduce.sh all --cluster slurm --workers 40 --slurm-partition cpu
+# Every job trains then evaluates into results/sweeps/paper/<job>/; a rerun skips what is complete, so an
+# interrupted reproduction goes on where it stopped. The tables go to results/tables/ (markdown, JSON, PNG).
+set -euo pipefail
+cd "$(dirname "$0")/.."
+what=${1:?usage: reproduce.sh table1|ablation|detection|figure3|all [sweep flags]}
+shift
+MAIN="main=--attack fgsm none --episodes 200"                      # eps 0.15, p 0.3: the training attack
+FIG3="fig3=--attack fgsm --episodes 20 --eps $(seq -s ' ' 0.01 0.01 0.20)"
+sweep() { python experiments/sweep.py --name paper "$@"; }
+tables() { [[ " ${SWEEP_FLAGS} " == *" --dry-run "* ]] || python experiments/aggregate.py results/sweeps/paper "$@"; }
+SWEEP_FLAGS="$*"
+
+if [[ $what == table1 || $what == all ]]; then      # Table 1: TRIDENT 5 seeds, SB3 PPO 3 seeds
+    sweep --scripts trident_ppo_lstm.py sb3_baseline.py --seeds 1 2 3 --evals "$MAIN" "$@"
+    sweep --scripts trident_ppo_lstm.py --seeds 4 5 --evals "$MAIN" "$@"
+    tables --only trident_ppo_lstm sb3_baseline --seeds 1 2 3 4 5 --labels main --out results/tables/table1 \
+        --compare trident_ppo_lstm:sb3_baseline --curves
+fi
+if [[ $what == ablation || $what == all ]]; then    # Tables 2-3: TRIDENT vs the feed-forward ablation, 5 seeds
+    sweep --scripts trident_ppo_lstm.py ff_ablation.py --seeds 1 2 3 4 5 --evals "$MAIN" "$@"
+    tables --only trident_ppo_lstm ff_ablation --seeds 1 2 3 4 5 --labels main --out results/tables/table2 \
+        --compare trident_ppo_lstm:ff_ablation --curves
+fi
+if [[ $what == detection || $what == all ]]; then   # 6.5.2: TRIDENT vs no detection head, 10 seeds
+    sweep --scripts trident_ppo_lstm.py nodetect_ablation.py --seeds 1 2 3 4 5 6 7 8 9 10 --evals "$MAIN" "$@"
+    tables --only trident_ppo_lstm nodetect_ablation --seeds 1 2 3 4 5 6 7 8 9 10 --labels main \
+        --out results/tables/detection_head --compare trident_ppo_lstm:nodetect_ablation --curves
+fi
+if [[ $what == figure3 || $what == all ]]; then     # Figure 3: Table 1's models over eval eps 0.01..0.20
+    sweep --scripts trident_ppo_lstm.py sb3_baseline.py --seeds 1 2 3 --evals "$MAIN" "$FIG3" "$@"
+    sweep --scripts trident_ppo_lstm.py --seeds 4 5 --evals "$MAIN" "$FIG3" "$@"
+    tables --only trident_ppo_lstm sb3_baseline --seeds 1 2 3 4 5 --labels fig3 --out results/tables/figure3 \
+        --figure3 fig3
+fi
