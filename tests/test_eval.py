@@ -260,6 +260,20 @@ def test_the_episode_set_is_the_first_indices_whatever_ends_first():
     assert first[0]["ret"] == alone[4]["ret"]
 
 
+def test_record_keeps_each_steps_true_observation_and_changes_nothing_else():
+    import gymnasium as gym
+
+    agent = Agent(11, 3, hidden=16)
+    plain = run_episodes(agent, "Hopper-v5", "fgsm", 2, 5, 0.1, 0.5, "raw", num_envs=1, progress=False)
+    recorded = run_episodes(agent, "Hopper-v5", "fgsm", 2, 5, 0.1, 0.5, "raw", num_envs=1, progress=False,
+                            record=True)
+    assert [r["ret"] for r in recorded] == [r["ret"] for r in plain] and plain[0]["observations"] == []
+    for k, run in enumerate(recorded):
+        assert len(run["observations"]) == run["length"]
+        np.testing.assert_array_equal(run["observations"][0], gym.make("Hopper-v5").reset(seed=5 + k)[0]
+                                      .astype(np.float32))
+
+
 def edited_checkpoint(tiny_checkpoint, path, edit):
     checkpoint = torch.load(tiny_checkpoint, weights_only=True)
     edit(checkpoint)

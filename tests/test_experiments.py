@@ -173,3 +173,17 @@ def test_aggregate_refuses_a_folder_without_complete_jobs(tmp_path):
     run = subprocess.run([sys.executable, os.path.join(ROOT, "experiments", "aggregate.py"), str(tmp_path)],
                          capture_output=True, text=True)
     assert run.returncode == 2 and "no complete job" in run.stderr and run.stderr.count("\n") == 1
+
+
+def test_a_flip_is_the_torso_pitch_passing_a_right_angle():
+    import failed_episodes
+
+    pitch = np.concatenate([0.5 * np.sin(np.arange(100)), np.linspace(0.5, 3.2, 20), np.full(80, 3.2)])
+    obs = np.zeros((200, 17))
+    obs[:, failed_episodes.PITCH], obs[:, failed_episodes.VELOCITY] = pitch, np.r_[np.full(110, 5.0), np.zeros(90)]
+    row, _, _ = failed_episodes.describe({"observations": list(obs), "ret": -300.0, "length": 200})
+    first = int(np.argmax(np.abs(pitch) > np.pi / 2))
+    assert row["flipped"] and row["flip_step"] == first and row["steps_on_back"] == 200 - first
+    assert row["velocity_after"] == pytest.approx(obs[first:, failed_episodes.VELOCITY].mean())
+    upright = failed_episodes.describe({"observations": list(obs[:100]), "ret": 4000.0, "length": 100})[0]
+    assert not upright["flipped"] and upright["flip_step"] is None
