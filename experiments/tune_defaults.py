@@ -26,6 +26,7 @@ ROUNDS = {  # round: (training seeds, variants; each variant is a --grid of the 
     1: ([101], [["total-timesteps=2000000"], [], ["log-std-init=-2"], ["update-epochs=10"], ["gamma=0.995"],
                 ["num-steps=512"],
                 ["clip-coef=0.1"]]),
+    2: ([102, 103], [["total-timesteps=2000000", "update-epochs=10"], ["total-timesteps=2000000"]]),  # round 1's two best
 }
 
 
@@ -91,7 +92,7 @@ def report(round_):
     ax.axhline(3500, color="grey", ls=":", lw=0.8)
     ax.set_xticks(range(len(names)), names, rotation=20, fontsize=8)
     ax.set_ylabel("return (30 + 30 held-out episodes)")
-    ax.set_title(f"Tuning round {round_}: one knob changed from the defaults")
+    ax.set_title(f"Tuning round {round_} (dotted: the goals, clean 5500, FGSM 5000, worst episode 3500)")
     ax.legend(fontsize=8)
     fig.tight_layout()
     fig.savefig(out / f"round{round_}.png", dpi=110)
