@@ -9,7 +9,7 @@ cd "$(dirname "$0")/.."
 what=${1:?usage: reproduce.sh table1|ablation|detection|figure3|all [sweep flags]}
 shift
 MAIN="main=--attack fgsm none --episodes 200"                      # eps 0.15, p 0.3: the training attack
-FIG3="fig3=--attack fgsm --episodes 20 --eps $(seq -s ' ' 0.01 0.01 0.20)"
+FIG3="fig3=--attack fgsm --episodes 10 --eps $(seq -s ' ' 0.01 0.01 0.20)"
 sweep() { python experiments/sweep.py --name paper "$@"; }
 tables() { [[ " ${SWEEP_FLAGS} " == *" --dry-run "* ]] || python experiments/aggregate.py results/sweeps/paper "$@"; }
 SWEEP_FLAGS="$*"

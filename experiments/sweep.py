@@ -12,6 +12,7 @@ through submitit: --cluster local on this machine, at most --workers at a time; 
 """
 import contextlib
 import fcntl
+import hashlib
 import io
 import itertools
 import json
@@ -163,10 +164,19 @@ def complete(job):
 def state_of(job):
     folder = Path(job["folder"])
     if complete(job):
-        return "complete"
+        trained = json.loads((folder / "train.json").read_text())
+        return "complete" if trained.get("script_sha256") == version_of(job["script"])["script_sha256"] else \
+            "complete (trained by another version of the script)"
     if (folder / "train.json").exists():
         return "trained"
     return "started" if checkpoint_of(folder) else "new"
+
+
+def version_of(script):
+    """The script's sha256 and the repository's commit: what a job was trained with."""
+    commit = subprocess.run(["git", "-C", str(ROOT), "rev-parse", "HEAD"], capture_output=True, text=True)
+    return {"script_sha256": hashlib.sha256((ROOT / script).read_bytes()).hexdigest(),
+            "commit": commit.stdout.strip() if commit.returncode == 0 else None}
 
 
 def run_logged(command, cwd, log):
@@ -216,7 +226,8 @@ def run_job(job):
             write_json(folder / "attempts.json", attempts)
             write_json(train_record, {"command": job["train"], "checkpoint": os.path.relpath(checkpoint_of(folder),
                                                                                              folder),
-                                      "seconds": sum(a["seconds"] for a in attempts), "attempts": len(attempts)})
+                                      "seconds": sum(a["seconds"] for a in attempts), "attempts": len(attempts),
+                                      **version_of(job["script"])})
         ckpt = str(folder / json.loads(train_record.read_text())["checkpoint"])
         for label, flags in job["evals"]:
             out, log = folder / f"eval_{label}.json", folder / f"eval_{label}.log"
@@ -293,7 +304,7 @@ def main(args):
     jobs = expand(args)
     if args.dry_run:
         for job in jobs:
-            print(f"{state_of(job):>9}  {job['name']}\n           {shlex.join(job['train'])}")
+            print(f"{job['name']}: {state_of(job)}\n    {shlex.join(job['train'])}")
         return 0
     reports = launch(args, jobs)
     failed = [r for r in reports if r["status"] == "failed"]
