@@ -56,7 +56,7 @@ class Args:
     # Algorithm specific arguments
     env_id: str = "HalfCheetah-v5"
     """the id of the environment"""
-    total_timesteps: int = 1_000_000
+    total_timesteps: int = 2_000_000
     """total environment steps of the experiment"""
     learning_rate: float = 3e-4
     """the learning rate of the optimizer (alpha)"""
@@ -72,7 +72,7 @@ class Args:
     """the lambda for the general advantage estimation (lambda_GAE)"""
     num_minibatches: int = 4
     """the number of mini-batches (each holds whole T_seq sequences)"""
-    update_epochs: int = 5
+    update_epochs: int = 10
     """the K epochs to update the policy"""
     norm_adv: bool = True
     """toggles advantages normalization (Alg. 1 l.16)"""
