@@ -147,8 +147,8 @@ def compare(runs, pairs):
             fail(f"--compare entry {pair!r} is not A:B")
         a, b = arm_matching(runs, left), arm_matching(runs, right)
         for k in sorted({key(r) for r in runs if r["arm"] == a} & {key(r) for r in runs if r["arm"] == b}, key=str):
-            side = lambda arm: sorted((r for r in runs if r["arm"] == arm and key(r) == k), key=lambda r: r["seed"])  # noqa: E731
-            ra, rb = side(a), side(b)
+            ra, rb = [sorted((r for r in runs if r["arm"] == arm and key(r) == k), key=lambda r: r["seed"])
+                      for arm in (a, b)]
             acc_a, acc_b = [accuracy(r) for r in ra if accuracy(r) is not None], \
                 [accuracy(r) for r in rb if accuracy(r) is not None]
             tests.append({"a": a, "b": b, "label": k[0], "attack": k[1], "eps": k[2],
@@ -170,7 +170,7 @@ def markdown(runs, summary, tests):
                      f"{r['std']:.2f} | {r['best']:.2f} | {r['worst']:.2f} | {pct(det and det['accuracy'])} | "
                      f"{pct(det and det['false_positive_rate'])} |")
     lines += ["", "## Over seeds", "", "| arm | eval | attack | eps | runs | mean ± std of run means | best run | "
-              "worst run | worst episode | IQM [95% CI] | detection | FPR |", "|---|---|---|---|---|---|---|---|---|---|---|---|"]
+              "worst run | worst episode | IQM [95% CI] | detection | FPR |", "|---" * 12 + "|"]
     for s in summary:
         ci = "" if s["iqm_ci95"] is None else f" [{s['iqm_ci95'][0]:.0f}, {s['iqm_ci95'][1]:.0f}]"
         det = "-" if s["detection_accuracy"] is None else pct(s["detection_accuracy"]) + (

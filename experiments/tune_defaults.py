@@ -2,6 +2,7 @@
 
     python experiments/tune_defaults.py --round 1            # train + score each variant (sweep 'tuning')
     python experiments/tune_defaults.py --round 1 --report   # table results/tuning/round1.json and its plot
+    python experiments/tune_defaults.py --round 0 --report   # every round: results/tuning/trials.json and .png
 
 A small explicit grid, one knob changed at a time from the defaults, on training seeds the reported tables do not
 use, each trial scored by eval.py on held-out episode seeds (3,000,000 + k; the reported tables use 1,000,000 + k):
@@ -26,14 +27,14 @@ ROUNDS = {  # round: (training seeds, variants; each variant is a --grid of the 
     1: ([101], [["total-timesteps=2000000"], [], ["log-std-init=-2"], ["update-epochs=10"], ["gamma=0.995"],
                 ["num-steps=512"],
                 ["clip-coef=0.1"]]),
-    2: ([102, 103], [["total-timesteps=2000000", "update-epochs=10"], ["total-timesteps=2000000"]]),  # round 1's two best
+    2: ([102, 103], [["total-timesteps=2000000", "update-epochs=10"], ["total-timesteps=2000000"]]),  # 1's two best
 }
 
 
 @dataclass
 class Args:
     round: int = 1
-    """which round of ROUNDS to run or report"""
+    """which round of ROUNDS to run or report (0 with --report: every round)"""
     report: bool = False
     """write the round's table (JSON) and plot instead of running it"""
     workers: int = 2
@@ -62,10 +63,12 @@ def score(job):
 
 
 def report(round_):
-    rows = [score(job) for job in jobs_of(round_) if (Path(job["folder"]) / "job.json").exists()]
+    todo = jobs_of(round_) if round_ else [job for r in sorted(ROUNDS) for job in jobs_of(r)]
+    rows = [score(job) for job in todo if (Path(job["folder"]) / "job.json").exists()]
+    stem = f"round{round_}" if round_ else "trials"
     out = Path("results/tuning")
     out.mkdir(parents=True, exist_ok=True)
-    with open(out / f"round{round_}.json", "w") as f:
+    with open(out / f"{stem}.json", "w") as f:
         json.dump({"score_eval": SCORE_EVAL, "failed_below": FAILED_BELOW, "trials": rows}, f, indent=1)
     print(f"| variant | seed | clean | FGSM | worst | failed | det. FGSM | FPR clean | train s |\n|{'---|' * 9}")
     for r in rows:
@@ -78,7 +81,7 @@ def report(round_):
     import matplotlib.pyplot as plt
 
     names = sorted({r["variant"] for r in rows}, key=lambda v: (v != "default", v))
-    fig, ax = plt.subplots(figsize=(9, 4))
+    fig, ax = plt.subplots(figsize=(10, 4.5))
     for i, name in enumerate(names):
         mine = [r for r in rows if r["variant"] == name]
         ax.scatter([i - 0.1] * len(mine), [r["clean"] for r in mine], color="tab:blue",
@@ -90,17 +93,19 @@ def report(round_):
     ax.axhline(5500, color="tab:blue", ls=":", lw=0.8)
     ax.axhline(5000, color="tab:red", ls=":", lw=0.8)
     ax.axhline(3500, color="grey", ls=":", lw=0.8)
-    ax.set_xticks(range(len(names)), names, rotation=20, fontsize=8)
+    short = [n.replace("total-timesteps=2000000", "2M steps").replace("_", " + ") for n in names]
+    ax.set_xticks(range(len(names)), short, rotation=20, fontsize=8)
     ax.set_ylabel("return (30 + 30 held-out episodes)")
-    ax.set_title(f"Tuning round {round_} (dotted: the goals, clean 5500, FGSM 5000, worst episode 3500)")
+    which = f"round {round_}" if round_ else "rounds " + ", ".join(map(str, ROUNDS))
+    ax.set_title(f"Tuning {which} (dotted: the goals, clean 5500, FGSM 5000, worst episode 3500)")
     ax.legend(fontsize=8)
     fig.tight_layout()
-    fig.savefig(out / f"round{round_}.png", dpi=110)
-    print(f"wrote {out / f'round{round_}.json'} and {out / f'round{round_}.png'}")
+    fig.savefig(out / f"{stem}.png", dpi=110)
+    print(f"wrote {out / f'{stem}.json'} and {out / f'{stem}.png'}")
 
 
 def main(args):
-    if args.round not in ROUNDS:
+    if args.round not in ROUNDS and not (args.report and args.round == 0):
         sweep.fail(f"--round must be one of {sorted(ROUNDS)}, got {args.round}")
     if args.report:
         return report(args.round)

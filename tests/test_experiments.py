@@ -118,7 +118,8 @@ def test_the_submitit_local_path_runs_a_job_and_reports_a_failed_one_with_its_lo
     assert by_job[good[0]["name"]]["status"] == "complete"
     failed = by_job[bad[0]["name"]]
     assert failed["status"] == "failed" and failed["part"] == "train"
-    assert failed["log"].endswith("train.log") and any("--p-attack must be in [0, 1]" in line for line in failed["tail"])
+    assert failed["log"].endswith("train.log")
+    assert any("--p-attack must be in [0, 1]" in line for line in failed["tail"])
     assert list((tmp_path / "local" / "submitit").glob("*_result.pkl"))  # it went through submitit
 
 
