@@ -107,6 +107,12 @@ def accuracy(run):
     return None if run["detection"] is None else run["detection"]["accuracy"]
 
 
+def balanced_accuracy(run):
+    """(TPR + TNR) / 2: 50% for a detector that flags nothing, where accuracy is 1 - p_attack (70%)."""
+    d = run["detection"]
+    return None if d is None or d["recall"] is None else (d["recall"] + 1.0 - d["false_positive_rate"]) / 2
+
+
 def summarize(runs, resamples):
     groups = defaultdict(list)
     for run in runs:
@@ -115,6 +121,7 @@ def summarize(runs, resamples):
     for (arm, label, attack, eps), members in sorted(groups.items(), key=lambda g: tuple(map(str, g[0]))):
         means = [m["mean"] for m in members]
         acc = [accuracy(m) for m in members if accuracy(m) is not None]
+        bal = [balanced_accuracy(m) for m in members if balanced_accuracy(m) is not None]
         point, low, high = iqm_interval([m["returns"] for m in members], resamples)
         summary.append({
             "arm": arm, "label": label, "attack": attack, "eps": eps, "runs": len(members),
@@ -128,6 +135,8 @@ def summarize(runs, resamples):
             "detection_accuracy_std": float(np.std(acc, ddof=1)) if len(acc) > 1 else None,
             "false_positive_rate": float(np.mean([m["detection"]["false_positive_rate"] for m in members]))
             if acc else None,
+            "balanced_accuracy": float(np.mean(bal)) if bal else None,
+            "balanced_accuracy_std": float(np.std(bal, ddof=1)) if len(bal) > 1 else None,
         })
     return summary
 
@@ -205,8 +214,12 @@ def plot_figure3(summary, label, path):
         if mine[0]["detection_accuracy"] is not None:
             acc = np.array([100 * s["detection_accuracy"] for s in mine])
             sd = np.array([100 * (s["detection_accuracy_std"] or 0.0) for s in mine])
-            left.plot(eps, acc, marker="o", ms=3, label=name)
+            line = left.plot(eps, acc, marker="o", ms=3, label=f"{name}: accuracy (the paper's metric)")[0]
             left.fill_between(eps, acc - sd, acc + sd, alpha=0.25)
+            bal = np.array([100 * s["balanced_accuracy"] for s in mine])
+            bsd = np.array([100 * (s["balanced_accuracy_std"] or 0.0) for s in mine])
+            left.plot(eps, bal, marker="s", ms=3, ls="--", color=line.get_color(), label=f"{name}: balanced accuracy")
+            left.fill_between(eps, bal - bsd, bal + bsd, alpha=0.15, color=line.get_color())
         ret, sd = np.array([s["mean"] for s in mine]), np.array([s["std"] for s in mine])
         right.plot(eps, ret, marker="o", ms=3, label=name)
         right.fill_between(eps, ret - sd, ret + sd, alpha=0.25)
@@ -215,9 +228,9 @@ def plot_figure3(summary, label, path):
         ax.set_xlabel("evaluation eps (FGSM, raw units, p = 0.3)")
         ax.legend(fontsize=8)
     left.axhline(80, color="grey", ls=":", lw=0.8)
-    left.set_ylabel("detection accuracy (%)")
+    left.set_ylabel("detection (%)")
     right.set_ylabel("episode return")
-    left.set_title("Detection accuracy against eps (mean ± std over runs)")
+    left.set_title("Detection against eps (mean ± std over runs)")
     right.set_title("Return against eps (mean ± std over runs)")
     fig.tight_layout()
     fig.savefig(path, dpi=110)

@@ -86,7 +86,10 @@ def main(args):
         bottom.set_ylabel("forward velocity (m/s)")
         bottom.set_xlabel("step")
         top.legend(fontsize=7)
-        top.set_title(f"{os.path.basename(args.checkpoint)}, attack {args.attack}")
+        path = os.path.abspath(args.checkpoint)  # a sweep job's checkpoint is named by its job folder
+        name = os.path.basename(path.split(f"{os.sep}runs{os.sep}")[0]) if f"{os.sep}runs{os.sep}" in path else \
+            os.path.basename(path)
+        top.set_title(f"{name}, attack {args.attack}")
         fig.tight_layout()
         fig.savefig(args.png, dpi=110)
 
