@@ -27,6 +27,9 @@ import tyro
 from scipy import stats
 
 
+FAILED_BELOW = 3500.0  # an episode under this return failed (a flip or a stall in HalfCheetah: docs/implementation.md)
+
+
 @dataclass
 class Args:
     sweeps: tyro.conf.Positional[List[str]]
@@ -128,6 +131,10 @@ def summarize(runs, resamples):
             "seeds": sorted(m["seed"] for m in members), "episodes_per_run": members[0]["episodes"],
             "mean": float(np.mean(means)), "std": float(np.std(means, ddof=1)) if len(means) > 1 else 0.0,
             "best_run": float(max(means)), "worst_run": float(min(means)),
+            "episodes": int(sum(len(m["returns"]) for m in members)),
+            "episode_mean": float(np.mean(np.concatenate([m["returns"] for m in members]))),
+            "episode_std": float(np.std(np.concatenate([m["returns"] for m in members]))),
+            "failed_episodes": int(sum(np.sum(np.asarray(m["returns"]) < FAILED_BELOW) for m in members)),
             "best_episode": float(max(max(m["returns"]) for m in members)),
             "worst_episode": float(min(min(m["returns"]) for m in members)),
             "iqm": point, "iqm_ci95": None if low is None else [low, high],
@@ -179,13 +186,15 @@ def markdown(runs, summary, tests):
                      f"{r['std']:.2f} | {r['best']:.2f} | {r['worst']:.2f} | {pct(det and det['accuracy'])} | "
                      f"{pct(det and det['false_positive_rate'])} |")
     lines += ["", "## Over seeds", "", "| arm | eval | attack | eps | runs | mean ± std of run means | best run | "
-              "worst run | worst episode | IQM [95% CI] | detection | FPR |", "|---" * 12 + "|"]
+              "worst run | all episodes: mean ± std | worst episode | failed (< 3500) | IQM [95% CI] | detection | "
+              "FPR |", "|---" * 14 + "|"]
     for s in summary:
         ci = "" if s["iqm_ci95"] is None else f" [{s['iqm_ci95'][0]:.0f}, {s['iqm_ci95'][1]:.0f}]"
         det = "-" if s["detection_accuracy"] is None else pct(s["detection_accuracy"]) + (
             "" if s["detection_accuracy_std"] is None else f" ± {pct(s['detection_accuracy_std'])}")
         lines.append(f"| {s['arm']} | {s['label']} | {s['attack']} | {s['eps']:g} | {s['runs']} | {s['mean']:.2f} ± "
-                     f"{s['std']:.2f} | {s['best_run']:.2f} | {s['worst_run']:.2f} | {s['worst_episode']:.2f} | "
+                     f"{s['std']:.2f} | {s['best_run']:.2f} | {s['worst_run']:.2f} | {s['episode_mean']:.2f} ± "
+                     f"{s['episode_std']:.2f} | {s['worst_episode']:.2f} | {s['failed_episodes']}/{s['episodes']} | "
                      f"{s['iqm']:.2f}{ci} | {det} | {pct(s['false_positive_rate'])} |")
     if tests:
         lines += ["", "## Welch's t-tests (run means)", "", "| A | B | eval | attack | eps | return: t, p | "

@@ -154,6 +154,7 @@ def test_the_aggregate_of_real_runs_matches_their_eval_files(tiny_sweep, tmp_pat
     assert row["runs"] == 2 and row["seeds"] == [1, 2]
     assert row["mean"] == pytest.approx(np.mean(fgsm_means)) and row["std"] == pytest.approx(np.std(fgsm_means, ddof=1))
     assert row["detection_accuracy"] is not None and 0.0 <= row["balanced_accuracy"] <= 1.0
+    assert row["episodes"] == 4 and row["failed_episodes"] == 4  # 2 runs x 2 episodes, untrained: all fail
     assert len(table["runs"]) == 4 * (2 + 2)  # 4 jobs x (quick: fgsm, none; grid: two eps)
     test = next(t for t in table["tests"] if t["label"] == "quick" and t["attack"] == "fgsm")
     ff_means = [r["mean"] for r in table["runs"] if r["arm"].startswith("ff_ablation") and r["label"] == "quick"
