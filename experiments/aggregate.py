@@ -309,4 +309,7 @@ def main(args):
 
 
 if __name__ == "__main__":
-    main(tyro.cli(Args))
+    sys.path.insert(0, str(Path(__file__).resolve().parent))
+    from sweep import parse_args
+
+    main(parse_args(cls=Args, tool="aggregate.py"))

@@ -95,4 +95,7 @@ def main(args):
 
 
 if __name__ == "__main__":
-    main(tyro.cli(Args))
+    sys.path.insert(0, os.path.dirname(os.path.abspath(__file__)))
+    from sweep import parse_args
+
+    main(parse_args(cls=Args, tool="failed_episodes.py"))

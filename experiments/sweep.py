@@ -67,16 +67,19 @@ def fail(message):
     sys.exit(2)
 
 
-def parse_args(argv=None):
-    """tyro.cli(Args), a parse error cut from tyro's box to its first line (as the training scripts do)."""
+def parse_args(argv=None, cls=None, tool="sweep.py"):
+    """tyro.cli(cls or Args), a parse error cut from tyro's box to its first line (as the training scripts do)."""
     box = io.StringIO()
     try:
         with contextlib.redirect_stderr(box):
-            return tyro.cli(Args, args=argv)
+            return tyro.cli(cls or Args, args=argv)
     except SystemExit as e:
         lines = [line.strip(" │╭╮╰╯─") for line in box.getvalue().splitlines()]
         if e.code and any(lines[1:]):
-            fail(next(line for line in lines[1:] if line))
+            said = [line for line in lines[1:] if line]
+            first = f"{said[0]} {said[1]}" if said[0].endswith(":") and len(said) > 1 else said[0]
+            print(f"{tool}: error: {first}", file=sys.stderr)
+            sys.exit(2)
         sys.stderr.write(box.getvalue())
         raise
 

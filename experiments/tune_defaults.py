@@ -16,7 +16,6 @@ from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
-import tyro
 
 sys.path.insert(0, os.path.dirname(os.path.abspath(__file__)))
 import sweep  # noqa: E402
@@ -106,7 +105,8 @@ def report(round_):
 
 def main(args):
     if args.round not in ROUNDS and not (args.report and args.round == 0):
-        sweep.fail(f"--round must be one of {sorted(ROUNDS)}, got {args.round}")
+        print(f"tune_defaults.py: error: --round must be one of {sorted(ROUNDS)}, got {args.round}", file=sys.stderr)
+        return 2
     if args.report:
         return report(args.round)
     reports = sweep.launch(sweep.Args(name="tuning", workers=args.workers), jobs_of(args.round))
@@ -114,4 +114,4 @@ def main(args):
 
 
 if __name__ == "__main__":
-    sys.exit(main(tyro.cli(Args)))
+    sys.exit(main(sweep.parse_args(cls=Args, tool="tune_defaults.py")))

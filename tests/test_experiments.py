@@ -171,6 +171,18 @@ def test_aggregate_keeps_only_the_arms_and_seeds_asked_for(tiny_sweep):
     assert {(r["arm"].split("__")[0], r["seed"], r["label"]) for r in runs} == {("ff_ablation", 2, "quick")}
 
 
+@pytest.mark.parametrize("tool, argv, message", [
+    ("aggregate.py", ["x", "--bogus"], "aggregate.py: error: Unrecognized options: --bogus"),
+    ("tune_defaults.py", ["--round", "9"], "tune_defaults.py: error: --round must be one of"),
+    ("failed_episodes.py", [], "failed_episodes.py: error: Missing from"),
+    ("sweep.py", [], "sweep.py: error: Missing from"),
+])
+def test_the_experiment_tools_refuse_bad_flags_in_one_line(tool, argv, message):
+    run = subprocess.run([sys.executable, os.path.join(ROOT, "experiments", tool), *argv], capture_output=True,
+                         text=True)
+    assert run.returncode == 2 and run.stderr.count("\n") == 1 and message in run.stderr, run.stderr
+
+
 def test_aggregate_refuses_a_folder_without_complete_jobs(tmp_path):
     run = subprocess.run([sys.executable, os.path.join(ROOT, "experiments", "aggregate.py"), str(tmp_path)],
                          capture_output=True, text=True)
