@@ -242,7 +242,7 @@ def test_eval_refuses_every_damaged_checkpoint_in_one_line(real_checkpoint, corr
         return  # a key eval does not need (versions, iteration, ...): the checkpoint is still good
     if corrupt.__name__ == "flipped":
         try:  # a flip inside a tensor's data keeps the file readable: only non-finite values must be refused
-            loaded = torch.load(path, weights_only=True)
+            loaded = torch.load(path, map_location="cpu", weights_only=True)  # as eval.py loads it
             if all(torch.isfinite(t).all() for t in loaded["state_dict"].values() if t.is_floating_point()):
                 return
         except Exception:
