@@ -19,6 +19,7 @@ import json
 import os
 import re
 import shlex
+import shutil
 import subprocess
 import sys
 import time
@@ -168,18 +169,21 @@ def state_of(job):
     folder = Path(job["folder"])
     if complete(job):
         trained = json.loads((folder / "train.json").read_text())
-        return "complete" if trained.get("script_sha256") == version_of(job["script"])["script_sha256"] else \
+        return "complete" if trained.get("script_sha256") == script_sha256(job["script"]) else \
             "complete (trained by another version of the script)"
     if (folder / "train.json").exists():
         return "trained"
     return "started" if checkpoint_of(folder) else "new"
 
 
+def script_sha256(script):
+    return hashlib.sha256((ROOT / script).read_bytes()).hexdigest()
+
+
 def version_of(script):
     """The script's sha256 and the repository's commit: what a job was trained with."""
     commit = subprocess.run(["git", "-C", str(ROOT), "rev-parse", "HEAD"], capture_output=True, text=True)
-    return {"script_sha256": hashlib.sha256((ROOT / script).read_bytes()).hexdigest(),
-            "commit": commit.stdout.strip() if commit.returncode == 0 else None}
+    return {"script_sha256": script_sha256(script), "commit": commit.stdout.strip() if commit.returncode == 0 else None}
 
 
 def run_logged(command, cwd, log):
@@ -216,7 +220,7 @@ def run_job(job):
             resume_from = checkpoint_of(folder)
             if resume_from is None:  # a run killed before its first checkpoint: nothing to keep
                 for stale in Path(folder).glob("runs/*"):
-                    subprocess.run(["rm", "-rf", str(stale)], check=True)
+                    shutil.rmtree(stale)
             command = [sys.executable, str(ROOT / job["script"]), *job["train"][1:]]
             command += ["--resume", resume_from] if resume_from else []
             started = time.time()
