@@ -37,7 +37,8 @@ import torch
 import tyro
 
 # algo recorded in a checkpoint -> the script that defines its Agent and load_agent
-SCRIPTS = {name: name for name in ("trident_ppo_lstm", "ff_ablation", "nodetect_ablation", "sb3_baseline")}
+SCRIPTS = {name: name for name in ("trident_ppo_lstm", "ff_ablation", "nodetect_ablation", "sb3_baseline",
+                                    "trident_mixture")}
 ATTACKS = ("fgsm", "pgd", "mad", "random", "gaussian", "adaptive", "none")
 
 
@@ -60,6 +61,10 @@ class Args:
     """k, the number of steps of pgd, mad and adaptive (step size eps/k)"""
     kappa: float = 1.0
     """adaptive: weight of the detector penalty, maximise -V - kappa * max(0, logit - calibrated threshold)"""
+    correct: Literal["none", "predict", "project"] = "none"
+    """repair a step the detector flags (logit above the calibrated threshold, else 0) before the agent acts on it
+    (paper 8.1): predict: act on the detector's prediction s_hat_t instead; project: on s_hat_t moved into the eps
+    ball around what arrived (the true observation lies in that ball); none: act on what arrived (the paper)"""
     noise_std: Optional[float] = None
     """gaussian sensor noise std, in the units of eps (--attack-space; default eps/2), clipped to the eps ball,
     at every step, labelled clean"""
@@ -259,11 +264,21 @@ def attack_scale(agent, eps, noise_std, attack_space):
     return eps * unit, None if noise_std is None else noise_std * unit
 
 
+def repair(correct, agent, obs_pred, obs_norm, radius):
+    """The observation the agent acts on at a flagged step (normalized units): the prediction s_hat_t (predict),
+    or s_hat_t clipped to the eps ball around what arrived, |s - s_seen|_i <= radius_i in raw units (project)."""
+    if correct == "predict":
+        return obs_pred
+    ball = radius / torch.sqrt(agent.obs_var + 1e-8)  # the ball in normalized units
+    return torch.max(torch.min(obs_pred, obs_norm + ball), obs_norm - ball)
+
+
 def run_episodes(agent, env_id, kind, episodes, seed, eps, p_attack, attack_space, steps=10, noise_std=None,
-                 num_envs=8, threshold=0.0, kappa=1.0, progress=True, record=False):
+                 num_envs=8, threshold=0.0, kappa=1.0, progress=True, record=False, correct="none"):
     """Episodes 0..episodes-1, episode k seeded with seed + k. Returns per episode (in index order) its return,
-    length and, where the agent has a detector, the per-step labels, logits and starts; with record, also the
-    true observation of each step (before any attack) as a list of arrays."""
+    length and, where the agent has a detector, the per-step labels, logits and starts and how many steps were
+    repaired (correct; a step is repaired where its logit is above threshold); with record, also the true
+    observation of each step (before any attack) as a list of arrays."""
     import gymnasium as gym
     from tqdm import tqdm
 
@@ -285,7 +300,7 @@ def run_episodes(agent, env_id, kind, episodes, seed, eps, p_attack, attack_spac
         slots[e] = dict(k=k, obs=torch.as_tensor(obs, dtype=torch.float32)[None], state=agent.zero_state(1),
                         start=torch.ones(1), prev=None, mask_rng=np.random.default_rng(seed + k),
                         generator=torch.Generator().manual_seed(seed + k), ret=0.0, length=0,
-                        labels=[], logits=[], starts=[], observations=[])
+                        labels=[], logits=[], starts=[], observations=[], corrected=0)
 
     for e in range(len(envs)):
         begin(e)
@@ -305,7 +320,11 @@ def run_episodes(agent, env_id, kind, episodes, seed, eps, p_attack, attack_spac
                 if has_detector and s["prev"] is not None:  # no Phi_{t-1} at an episode's first step
                     s["starts"].append(len(s["labels"]) == 0)
                     s["labels"].append(int(attacked and kind != "gaussian"))
-                    s["logits"].append(float(agent.detect(s["prev"], obs_norm)[2]))
+                    obs_pred, _, logit = agent.detect(s["prev"], obs_norm)
+                    s["logits"].append(float(logit))
+                    if correct != "none" and logit.item() > threshold:  # paper 8.1: act on a repaired observation
+                        obs_norm = repair(correct, agent, obs_pred, obs_norm, radius)
+                        s["corrected"] += 1
                 features, s["state"] = agent.step_lstm(obs_norm, s["state"], s["start"])
                 action = agent.action_dist(features).mean  # deterministic: the policy mean
                 s["prev"], s["start"] = features, torch.zeros(1)
@@ -314,7 +333,7 @@ def run_episodes(agent, env_id, kind, episodes, seed, eps, p_attack, attack_spac
                     s["length"] + 1
                 if terminated or truncated:
                     results[s["k"]] = {key: s[key] for key in ("ret", "length", "labels", "logits", "starts",
-                                                               "observations")}
+                                                               "observations", "corrected")}
                     bar.update(1)
                     begin(e)
     bar.close()
@@ -331,17 +350,18 @@ def calibrate(agent, env_id, episodes, seed, fpr, num_envs, progress=True):
 
 
 def evaluate(agent, env_id, kind, episodes, eps, p_attack, attack_space, steps=10, noise_std=None, num_envs=8,
-             seed=1_000_000, calibrated_threshold=None, kappa=1.0, progress=True):
+             seed=1_000_000, calibrated_threshold=None, kappa=1.0, progress=True, correct="none"):
     """One (checkpoint, attack, eps) row: returns and detection metrics. noise_std in the units of eps."""
     started = time.time()
     threshold = 0.0 if calibrated_threshold is None else calibrated_threshold  # the one adaptive must stay under
     runs = run_episodes(agent, env_id, kind, episodes, seed, eps, p_attack, attack_space, steps, noise_std, num_envs,
-                        threshold, kappa, progress)
+                        threshold, kappa, progress, correct=correct)
     returns = np.array([r["ret"] for r in runs])
     result = {
         "attack": kind, "eps": eps, "p_attack": 1.0 if kind == "gaussian" else p_attack, "attack_space": attack_space,
         "attack_steps": steps if kind in ("pgd", "mad", "adaptive") else None,
         "noise_std": noise_std if kind == "gaussian" else None, "kappa": kappa if kind == "adaptive" else None,
+        "correct": correct, "corrected_steps": sum(r["corrected"] for r in runs),
         "episodes": episodes, "seed": seed, "seconds": time.time() - started,
         "mean": float(returns.mean()), "std": float(returns.std()),
         "best": float(returns.max()), "worst": float(returns.min()),
@@ -402,6 +422,9 @@ def main(args):
     torch.set_num_threads(args.threads)
     torch.distributions.Distribution.set_default_validate_args(False)
     loaded = [(path, *load(path)) for path in args.checkpoints]  # every file checked before any episode runs
+    for path, agent, _ in loaded:
+        if args.correct != "none" and not (hasattr(agent, "detect") and hasattr(agent, "predictor")):
+            fail(f"--correct {args.correct}: {path} has no detector that predicts the observation to repair with")
     report = {"eval_args": asdict(args), "checkpoints": []}
     for path, agent, checkpoint in loaded:
         train = checkpoint["args"]
@@ -420,11 +443,12 @@ def main(args):
             noise_std = args.noise_std if args.noise_std is not None else eps / 2
             for kind in args.attack:
                 r = evaluate(agent, checkpoint["env_id"], kind, args.episodes, eps, p_attack, space, args.attack_steps,
-                             noise_std, args.num_envs, args.seed, threshold, args.kappa, args.progress)
+                             noise_std, args.num_envs, args.seed, threshold, args.kappa, args.progress, args.correct)
                 entry["results"].append(r)
                 acc = fmt(r["detection"]["accuracy"], True) if r["detection"] else "- (no detector)"
-                print(f"{path} {kind} eps {eps:g}: return {r['mean']:.1f} ± {r['std']:.1f}, detection acc. {acc}, "
-                      f"{r['episodes']} episodes in {r['seconds']:.0f} s", flush=True)
+                repaired = f", {r['corrected_steps']} steps repaired ({args.correct})" if args.correct != "none" else ""
+                print(f"{path} {kind} eps {eps:g}: return {r['mean']:.1f} ± {r['std']:.1f}, detection acc. {acc}"
+                      f"{repaired}, {r['episodes']} episodes in {r['seconds']:.0f} s", flush=True)
         report["checkpoints"].append(entry)
     print_tables(report)
     if args.json:

@@ -328,3 +328,17 @@ def attach(agent, rollout_step, unroll, num_envs, eps, attack_space):
     if used:
         say(f"using {' and '.join(used)}, checked equal to the script's code on this agent (--accel off: never)")
     return step_fn, unroll_fn
+
+
+def attach_unroll(agent, unroll):
+    """The unroll alone, for a script whose rollout step the C step does not implement (trident_mixture.py): the
+    fused unroll where it matches the script's on this agent, the script's own elsewhere. One line on stderr."""
+    if agent.obs_mean.device.type != "cpu" or layout_problem(agent):
+        say("the fused unroll does not fit this agent: running the readable unroll")
+        return unroll
+    difference = unroll_difference(agent, unroll)
+    if difference:
+        say(f"refused the fused unroll: {difference} from the script's unroll; running the readable one")
+        return unroll
+    say("using the fused unroll, checked equal to the script's on this agent (--accel off: never)")
+    return fused_unroll

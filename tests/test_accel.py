@@ -223,3 +223,18 @@ def test_attach_steps_aside_on_cuda(capsys):
     agent = make_agent().cuda()
     assert attach(agent) == (rollout_step, Agent.unroll)
     assert "CPU only" in capsys.readouterr().err
+
+
+def test_attach_unroll_gives_the_fused_unroll_only_where_it_matches(capsys):
+    """trident_mixture.py's rollout step is its own, so it asks for the unroll alone."""
+    def edited_unroll(agent, obs_norm, starts, init_state):  # never resets the state
+        return agent.lstm(obs_norm, init_state)[0]
+
+    agent = make_agent()
+    assert accel.attach_unroll(agent, Agent.unroll) is accel.fused_unroll
+    assert accel.attach_unroll(agent, edited_unroll) is edited_unroll
+    err = capsys.readouterr().err.strip().splitlines()
+    assert err[0].startswith("accel: using the fused unroll") and "refused the fused unroll: features differ" in err[1]
+    agent.critic = nn.Sequential(nn.Linear(32, 32), nn.ReLU(), nn.Linear(32, 1))
+    assert accel.attach_unroll(agent, Agent.unroll) is Agent.unroll
+    assert "does not fit this agent" in capsys.readouterr().err

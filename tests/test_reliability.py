@@ -15,16 +15,17 @@ from hypothesis import strategies as st
 import eval as eval_py
 from conftest import script
 
-TRIDENT_FAMILY = ["trident_ppo_lstm", "nodetect_ablation", "ff_ablation"]
+TRIDENT_FAMILY = ["trident_ppo_lstm", "nodetect_ablation", "ff_ablation", "trident_mixture"]
 FF_TINY = ["--num-envs", "2", "--num-steps", "64", "--num-minibatches", "2", "--update-epochs", "1"]
 TINY = {
     "trident_ppo_lstm": [*FF_TINY, "--seq-len", "16"],
     "nodetect_ablation": [*FF_TINY, "--seq-len", "16"],
     "ff_ablation": FF_TINY,
+    "trident_mixture": [*FF_TINY, "--seq-len", "16"],
     "sb3_baseline": ["--no-progress"],
 }
 CHECKPOINT = {"trident_ppo_lstm": "trident.pt", "nodetect_ablation": "trident.pt", "ff_ablation": "trident.pt",
-              "sb3_baseline": "sb3_baseline.pt"}
+              "trident_mixture": "trident.pt", "sb3_baseline": "sb3_baseline.pt"}
 
 
 def scalars(run_dir, tag):

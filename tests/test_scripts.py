@@ -11,7 +11,7 @@ import torch
 from conftest import script
 
 TRIDENT_FAMILY = ["trident_ppo_lstm", "nodetect_ablation", "ff_ablation"]
-SCRIPTS = TRIDENT_FAMILY + ["sb3_baseline"]
+SCRIPTS = TRIDENT_FAMILY + ["trident_mixture", "sb3_baseline"]
 OBS_DIM, ACT_DIM, NUM_ENVS, EPS = 17, 6, 8, 0.15
 TINY = {
     "trident_ppo_lstm": ["--num-envs", "2", "--num-steps", "64", "--seq-len", "16", "--num-minibatches", "2",
@@ -20,6 +20,8 @@ TINY = {
                           "--update-epochs", "1", "--total-timesteps", "512"],
     "ff_ablation": ["--num-envs", "2", "--num-steps", "64", "--num-minibatches", "2", "--update-epochs", "1",
                     "--total-timesteps", "512"],
+    "trident_mixture": ["--num-envs", "2", "--num-steps", "64", "--seq-len", "16", "--num-minibatches", "2",
+                        "--update-epochs", "1", "--total-timesteps", "512"],
     "sb3_baseline": ["--total-timesteps", "1024", "--no-progress"],
 }
 
@@ -76,6 +78,9 @@ def test_a_tiny_run_writes_a_checkpoint_that_eval_evaluates(name, tmp_path):
     accel_lines = [line for line in result.stderr.splitlines() if line.startswith("accel:")]
     if name in ("trident_ppo_lstm", "nodetect_ablation"):  # the accelerator's check passes on both
         assert accel_lines and ("using the C rollout step" in accel_lines[0] or "cannot be built" in accel_lines[0])
+    elif name == "trident_mixture":  # its rollout step is its own: the fused unroll at most
+        assert accel_lines == ["accel: using the fused unroll, checked equal to the script's on this agent (--accel "
+                               "off: never)"]
     else:
         assert not accel_lines
     out = tmp_path / "eval.json"
@@ -85,7 +90,7 @@ def test_a_tiny_run_writes_a_checkpoint_that_eval_evaluates(name, tmp_path):
     assert evaluated.returncode == 0, evaluated.stderr
     (entry,) = json.loads(out.read_text())["checkpoints"]
     assert entry["algo"] == name and [r["lengths"] for r in entry["results"]] == [[1000], [1000]]
-    has_detector = name in ("trident_ppo_lstm", "ff_ablation")
+    has_detector = name in ("trident_ppo_lstm", "ff_ablation", "trident_mixture")
     assert all((r["detection"] is not None) == has_detector for r in entry["results"])
     assert (entry["calibrated_threshold"] is not None) == has_detector
     if has_detector:
@@ -134,7 +139,7 @@ def test_bad_flags_are_refused_in_one_line(name, flags, message, tmp_path):
     assert not (tmp_path / "runs").exists()
 
 
-@pytest.mark.parametrize("name", TRIDENT_FAMILY)
+@pytest.mark.parametrize("name", TRIDENT_FAMILY + ["trident_mixture"])
 def test_eps_out_of_range_is_refused(name, tmp_path):
     result = subprocess.run([sys.executable, script(f"{name}.py"), "--eps", "inf"], cwd=tmp_path, capture_output=True,
                             text=True, timeout=120)

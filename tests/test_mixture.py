@@ -1,0 +1,168 @@
+"""trident_mixture.py (attacks drawn from a set, eps from a range, sensor noise labelled clean) and eval.py --correct."""
+import glob
+import json
+import subprocess
+import sys
+
+import numpy as np
+import pytest
+import torch
+
+import eval as eval_py
+import trident_mixture as mixture
+from conftest import script
+
+OBS_DIM, ACT_DIM, NUM_ENVS = 17, 6, 8
+TINY = ["--num-envs", "2", "--num-steps", "64", "--seq-len", "16", "--num-minibatches", "2", "--update-epochs", "1",
+        "--total-timesteps", "512", "--threads", "1", "--accel", "off"]
+
+
+def live_agent():
+    torch.manual_seed(0)
+    agent = mixture.Agent(OBS_DIM, ACT_DIM, hidden=32)
+    agent.update_obs_rms(torch.randn(500, OBS_DIM) * 3 + 1)
+    state = agent.zero_state(NUM_ENVS)
+    state = (state[0] + 0.3 * torch.randn_like(state[0]), state[1] + 0.3 * torch.randn_like(state[1]))
+    return agent, torch.randn(NUM_ENVS, OBS_DIM), state, torch.zeros(NUM_ENVS)
+
+
+def value(agent, obs, state, start):
+    with torch.no_grad():
+        return agent.get_value(agent.step_lstm(agent.normalize(obs), state, start)[0])
+
+
+@pytest.mark.parametrize("kind", ["fgsm", "pgd", "random", "mad"])
+def test_every_training_attack_stays_in_its_own_eps_ball(kind):
+    agent, obs, state, start = live_agent()
+    radius = torch.linspace(0.05, 0.2, NUM_ENVS)[:, None] * torch.rand(1, OBS_DIM).add(0.5)  # per env and dim
+    attacked = mixture.perturb(kind, agent, obs, state, start, radius, 10, np.random.default_rng(0))
+    delta = (attacked - obs).abs()
+    assert torch.all(delta <= radius + 1e-6) and torch.all(delta.amax(1) > 0)
+    if kind in ("fgsm", "pgd"):  # both climb down the value
+        assert torch.all(value(agent, attacked, state, start) < value(agent, obs, state, start))
+
+
+def test_mad_moves_the_actions_further_than_random_noise_in_the_same_ball():
+    agent, obs, state, start = live_agent()
+    radius = torch.full((NUM_ENVS, OBS_DIM), 0.3)
+
+    def action_shift(kind):
+        x = mixture.perturb(kind, agent, obs, state, start, radius, 10, np.random.default_rng(1))
+        with torch.no_grad():
+            mean = lambda o: agent.action_dist(agent.step_lstm(agent.normalize(o), state, start)[0]).mean  # noqa
+            return (mean(x) - mean(obs)).norm(dim=1)
+
+    assert action_shift("mad").mean() > 2 * action_shift("random").mean()
+
+
+def test_sensor_noise_changes_what_the_agent_sees_but_is_labelled_clean():
+    agent, obs, state, start = live_agent()
+    args = mixture.Args(attacks=("fgsm", "random"), noise_std=0.075, eps=0.15)
+    attack_mask = torch.tensor([True, False] * (NUM_ENVS // 2))
+    kinds = np.array([0, 0, 1, 0] * (NUM_ENVS // 4))
+    attack_eps = torch.full((NUM_ENVS,), 0.1)
+    noise_mask = torch.ones(NUM_ENVS, dtype=torch.bool)  # drawn everywhere, applied where not attacked
+    obs_norm, clean_norm, *_, labels = mixture.rollout_step(agent, obs, state, start, attack_mask, kinds, attack_eps,
+                                                            noise_mask, args, np.random.default_rng(0))
+    assert torch.equal(labels, attack_mask)
+    seen_raw = obs_norm * torch.sqrt(agent.obs_var + 1e-8) + agent.obs_mean  # back to raw (no clipping at these obs)
+    delta = (seen_raw - obs).abs()
+    assert torch.all(delta[attack_mask] <= 0.1 + 1e-4) and torch.all(delta[~attack_mask] <= 0.15 + 1e-4)
+    assert torch.all(delta[~attack_mask].amax(1) > 0) and not torch.equal(obs_norm, clean_norm)
+    fgsm_envs = attack_mask & torch.from_numpy(kinds == 0)
+    torch.testing.assert_close(delta[fgsm_envs].amax(1), torch.full((int(fgsm_envs.sum()),), 0.1), atol=1e-4, rtol=0)
+
+
+def test_with_every_piece_removed_it_trains_the_papers_algorithm_step_for_step(tmp_path):
+    """--attacks fgsm --eps-range None --noise-prob 0: the same checkpoint as trident_ppo_lstm.py, bit for bit."""
+    for name, flags in (("trident_ppo_lstm", []), ("trident_mixture", ["--attacks", "fgsm", "--eps-range", "None",
+                                                                     "--noise-prob", "0"])):
+        result = subprocess.run([sys.executable, script(f"{name}.py"), *TINY, *flags, "--exp-name", name],
+                                cwd=tmp_path, capture_output=True, text=True, timeout=300)
+        assert result.returncode == 0, result.stderr
+    (main,), (mix,) = (glob.glob(str(tmp_path / "runs" / f"*__{name}__*" / "trident.pt"))
+                       for name in ("trident_ppo_lstm", "trident_mixture"))
+    main, mix = torch.load(main, weights_only=True), torch.load(mix, weights_only=True)
+    assert mix["algo"] == "trident_mixture" and mix["args"]["attacks"] == ("fgsm",)
+    assert all(torch.equal(main["state_dict"][k], mix["state_dict"][k]) for k in main["state_dict"])
+
+
+def test_the_mixture_trains_on_other_draws_than_the_paper(tmp_path):
+    result = subprocess.run([sys.executable, script("trident_mixture.py"), *TINY, "--noise-prob", "0.5"],
+                            cwd=tmp_path, capture_output=True, text=True, timeout=300)
+    assert result.returncode == 0, result.stderr
+    (path,) = glob.glob(str(tmp_path / "runs" / "*" / "trident.pt"))
+    args = torch.load(path, weights_only=True)["args"]
+    assert args["attacks"] == ("fgsm", "pgd", "random", "mad") and args["eps_range"] == (0.1, 0.2)
+
+
+@pytest.mark.parametrize("flags, message", [
+    (["--eps-range", "0.2", "0.1"], "--eps-range must be two finite numbers 0 <= low <= high"),
+    (["--eps-range", "-0.1", "0.1"], "--eps-range must be two finite numbers 0 <= low <= high"),
+    (["--eps-range", "0.1", "inf"], "--eps-range must be two finite numbers 0 <= low <= high"),
+    (["--noise-prob", "1.5"], "--noise-prob must be in [0, 1]"),
+    (["--noise-std", "nan"], "--noise-std a finite number >= 0"),
+    (["--attack-steps", "0"], "--attack-steps must be >= 1"),
+    (["--attacks", "fgsm", "cw"], "--attacks"),
+])
+def test_bad_mixture_flags_are_refused_in_one_line(flags, message, tmp_path):
+    result = subprocess.run([sys.executable, script("trident_mixture.py"), *flags], cwd=tmp_path, capture_output=True,
+                            text=True, timeout=120)
+    assert result.returncode == 2 and message in result.stderr, result.stderr
+    assert "Traceback" not in result.stderr and len(result.stderr.strip().splitlines()) == 1
+
+
+# ---- eval.py --correct ----
+
+
+def test_project_repairs_into_the_eps_ball_around_what_arrived_and_predict_takes_the_prediction():
+    agent, obs, _, _ = live_agent()
+    radius = torch.full((1, OBS_DIM), 0.15)
+    obs_norm, obs_pred = agent.normalize(obs[:1]), agent.normalize(obs[:1] + 5 * torch.randn(1, OBS_DIM))
+    assert torch.equal(eval_py.repair("predict", agent, obs_pred, obs_norm, radius), obs_pred)
+    projected = eval_py.repair("project", agent, obs_pred, obs_norm, radius)
+    raw_shift = (projected - obs_norm) * torch.sqrt(agent.obs_var + 1e-8)
+    assert torch.all(raw_shift.abs() <= 0.15 + 1e-5) and torch.allclose(raw_shift.abs(), torch.full_like(raw_shift,
+                                                                                                       0.15))
+    near = obs_norm + 0.01  # a prediction already inside the ball is taken as it is
+    assert torch.equal(eval_py.repair("project", agent, near, obs_norm, radius), near)
+
+
+@pytest.fixture(scope="module")
+def trident_checkpoint(tmp_path_factory):
+    cwd = tmp_path_factory.mktemp("train")
+    subprocess.run([sys.executable, script("trident_mixture.py"), *TINY, "--total-timesteps", "128", "--hidden",
+                    "16"], cwd=cwd, capture_output=True, timeout=300, check=True)
+    (path,) = glob.glob(str(cwd / "runs" / "*" / "trident.pt"))
+    return path
+
+
+def test_a_step_is_repaired_exactly_where_the_detector_flags_it(trident_checkpoint):
+    agent, _ = eval_py.load(trident_checkpoint)
+    run = lambda correct, threshold: eval_py.run_episodes(  # noqa: E731
+        agent, "HalfCheetah-v5", "fgsm", 1, 7, 0.15, 0.3, "raw", threshold=threshold, progress=False, correct=correct)
+    (plain,), (never,) = run("none", 0.0), run("project", float("inf"))
+    assert never["corrected"] == 0 and never["ret"] == plain["ret"] and never["logits"] == plain["logits"]
+    (always,) = run("project", -float("inf"))
+    assert always["corrected"] == len(always["logits"]) == 999  # every step but the first (no Phi_{t-1} there)
+    assert always["ret"] != plain["ret"]
+    threshold = float(np.median(plain["logits"]))
+    (half,) = run("predict", threshold)
+    first_flag = next(t for t, logit in enumerate(plain["logits"]) if logit > threshold)
+    assert half["logits"][: first_flag + 1] == plain["logits"][: first_flag + 1]  # equal until the first repair acts
+    assert half["corrected"] == sum(logit > threshold for logit in half["logits"])
+
+
+def test_correct_reports_the_repaired_steps_and_refuses_a_detector_without_a_prediction(trident_checkpoint, tmp_path):
+    out = tmp_path / "eval.json"
+    result = subprocess.run([sys.executable, script("eval.py"), trident_checkpoint, "--episodes", "1", "--attack",
+                             "fgsm", "--calibration-episodes", "1", "--correct", "project", "--json", str(out),
+                             "--no-progress"], capture_output=True, text=True, timeout=300)
+    assert result.returncode == 0, result.stderr
+    (row,) = json.loads(out.read_text())["checkpoints"][0]["results"]
+    assert row["correct"] == "project" and 0 < row["corrected_steps"] <= 999
+    ff = script("results/checkpoints/paper_ff_ablation_seed1_2M.pt")  # its detector classifies s_t, predicts nothing
+    refused = subprocess.run([sys.executable, script("eval.py"), ff, "--correct", "predict"], capture_output=True,
+                             text=True, timeout=120)
+    assert refused.returncode == 2 and "no detector that predicts" in refused.stderr
+    assert len(refused.stderr.strip().splitlines()) == 1

@@ -1,0 +1,770 @@
+# TRIDENT trained under a mixture of attacks (beyond the paper, its sections 7 and 8.2): each attacked step draws
+# its attack from --attacks (fgsm, pgd, random, mad: eval.py's, batched) and its eps from --eps-range, and clean
+# steps get sensor noise labelled clean (--noise-prob), so the detector learns "does not fit the dynamics", not
+# FGSM's signature. A copy of trident_ppo_lstm.py changed only there: `diff` the two files to see it. With
+# --attacks fgsm --eps-range 0.15 0.15 --noise-prob 0 it trains the paper's algorithm, step for step (tested).
+import contextlib
+import io
+import math
+import os
+import random
+import sys
+import time
+import warnings
+from dataclasses import asdict, dataclass
+from typing import Literal, Optional, Tuple
+
+import gymnasium as gym
+import numpy as np
+import torch
+import torch.nn as nn
+import torch.nn.functional as F
+import tyro
+from torch.distributions import Normal
+
+try:  # optional, beside this file: a faster unroll that checks itself against the code below
+    import accel
+except ImportError:
+    accel = None
+
+ALGO = "trident_mixture"
+
+
+@dataclass
+class Args:
+    exp_name: str = ALGO
+    """the name of this experiment (part of the run name)"""
+    seed: int = 1
+    """seed of the experiment"""
+    torch_deterministic: bool = True
+    """if toggled, `torch.backends.cudnn.deterministic=True`"""
+    cuda: bool = False
+    """if toggled, run on CUDA when a GPU is present (off by default: see README, speed)"""
+    threads: int = 2
+    """torch intra-op threads (2 suits this project's 2-core machine; see README)"""
+    accel: Literal["auto", "off"] = "auto"
+    """auto: use accel/'s fused unroll where it matches this script's on this agent; off: never (the C rollout
+    step is FGSM only: never used here)"""
+    track: bool = True
+    """write tensorboard events under runs/<run_name>"""
+    save_model: bool = True
+    """write the checkpoint runs/<run_name>/trident.pt"""
+    checkpoint_every: int = 10
+    """also write the checkpoint every N iterations (0: only at the end)"""
+    resume: Optional[str] = None
+    """a checkpoint to go on from (its run folder, flags, optimizer, normalizers, random states and iteration; the
+    envs' own state is not saved, so a resumed run starts new episodes); other flags are ignored"""
+
+    # Algorithm specific arguments
+    env_id: str = "HalfCheetah-v5"
+    """the id of the environment"""
+    total_timesteps: int = 2_000_000
+    """total environment steps of the experiment"""
+    learning_rate: float = 3e-4
+    """the learning rate of the optimizer (alpha)"""
+    anneal_lr: bool = True
+    """linearly anneal the learning rate to 0 (Alg. 1 l.30)"""
+    num_envs: int = 8
+    """the number of parallel game environments"""
+    num_steps: int = 256
+    """the number of steps to run in each environment per policy rollout (N_steps)"""
+    gamma: float = 0.99
+    """the discount factor gamma"""
+    gae_lambda: float = 0.95
+    """the lambda for the general advantage estimation (lambda_GAE)"""
+    num_minibatches: int = 4
+    """the number of mini-batches (each holds whole T_seq sequences)"""
+    update_epochs: int = 10
+    """the K epochs to update the policy"""
+    norm_adv: bool = True
+    """toggles advantages normalization (Alg. 1 l.16)"""
+    clip_coef: float = 0.2
+    """the surrogate clipping coefficient (epsilon_clip)"""
+    clip_vloss: bool = True
+    """toggles whether or not to use a clipped loss for the value function (Alg. 1 l.21)"""
+    ent_coef: float = 0.0
+    """coefficient of the entropy (c_2)"""
+    vf_coef: float = 0.5
+    """coefficient of the value function (c_1 = 0.5 * vf_coef, as in CleanRL)"""
+    max_grad_norm: float = 0.5
+    """the maximum norm for the gradient clipping (g_max)"""
+    target_kl: Optional[float] = None
+    """the target KL divergence threshold (early stop of the epochs)"""
+
+    # TRIDENT specific arguments
+    hidden: int = 256
+    """LSTM hidden size d_h (also the width of the actor, critic and predictor heads)"""
+    log_std_init: float = -1.0
+    """initial value of the state-independent action log-std"""
+    eps: float = 0.15
+    """the attack bound when --eps-range is not given, and the ball sensor noise is clipped to (raw observation
+    units by default, see --attack-space)"""
+    p_attack: float = 0.3
+    """probability that an env is attacked at a step (Alg. 1 l.6)"""
+    attack_space: Literal["raw", "normalized"] = "raw"
+    """raw: eps in raw observation units (the paper); normalized: eps in running-normalized units (SA-PPO)"""
+    seq_len: int = 32
+    """TBPTT sequence length T_seq (must divide num_steps)"""
+    tbptt_init: Literal["stored", "zero"] = "stored"
+    """state each TBPTT sequence starts from: stored (the rollout's state at that step) or zero (Alg. 1 l.19)"""
+    lambda_d: float = 1.0
+    """weight lambda_d of the detection loss (Alg. 1 l.26)"""
+    pred_coef: float = 0.1
+    """weight of the prediction loss inside the detection loss (Alg. 1 l.24)"""
+    focal_gamma: float = 2.0
+    """focal loss focusing parameter gamma_focal (Alg. 1 l.23)"""
+    focal_alpha: float = 0.25
+    """focal loss weight alpha on the attacked class (Alg. 1 l.23)"""
+
+    # the mixture (each piece off: the paper's algorithm)
+    attacks: Tuple[Literal["fgsm", "pgd", "random", "mad"], ...] = ("fgsm", "pgd", "random", "mad")
+    """each attacked step draws one of these, uniformly (the paper: fgsm only)"""
+    eps_range: Optional[Tuple[float, float]] = (0.1, 0.2)
+    """each attacked step draws its eps uniformly from [low, high] (paper 8.2); none: always --eps"""
+    attack_steps: int = 10
+    """k, the steps of pgd and mad (step size eps/k), as eval.py's"""
+    noise_prob: float = 0.3
+    """probability that a clean step gets gaussian sensor noise, labelled clean (0: none, the paper)"""
+    noise_std: float = 0.075
+    """std of that noise in the units of --eps (eval.py's default eps/2), clipped to the --eps ball"""
+
+    # to be filled in runtime
+    batch_size: int = 0
+    """the batch size (computed in runtime)"""
+    minibatch_size: int = 0
+    """the mini-batch size in samples (computed in runtime)"""
+    num_iterations: int = 0
+    """the number of iterations (computed in runtime)"""
+
+
+def fail(message):
+    """Bad input: one line naming the problem, exit status 2, no traceback."""
+    print(f"{os.path.basename(sys.argv[0] or ALGO)}: error: {message}", file=sys.stderr)
+    sys.exit(2)
+
+
+def parse_args():
+    """tyro.cli(Args), with a parse error (a wrong type, an unknown flag) cut from tyro's box to its first line."""
+    box = io.StringIO()
+    try:
+        with contextlib.redirect_stderr(box):
+            return tyro.cli(Args)
+    except SystemExit as e:
+        lines = [line.strip(" │╭╮╰╯─") for line in box.getvalue().splitlines()]
+        if e.code and any(lines[1:]):
+            fail(next(line for line in lines[1:] if line))
+        sys.stderr.write(box.getvalue())
+        raise
+
+
+def check_args(args):
+    if not (math.isfinite(args.eps) and args.eps >= 0):  # also refuses nan and inf
+        fail(f"--eps must be a finite number >= 0, got {args.eps}")
+    if not 0.0 <= args.p_attack <= 1.0:
+        fail(f"--p-attack must be in [0, 1], got {args.p_attack}")
+    if args.eps_range is not None and not (all(map(math.isfinite, args.eps_range)) and 0 <= args.eps_range[0]
+                                           <= args.eps_range[1]):
+        fail(f"--eps-range must be two finite numbers 0 <= low <= high, got {args.eps_range}")
+    if not args.attacks:
+        fail("--attacks needs at least one attack")
+    if not 0.0 <= args.noise_prob <= 1.0 or not (math.isfinite(args.noise_std) and args.noise_std >= 0):
+        fail(f"--noise-prob must be in [0, 1] and --noise-std a finite number >= 0, got {args.noise_prob} and "
+             f"{args.noise_std}")
+    for name in ("num_envs", "num_steps", "seq_len", "num_minibatches", "update_epochs", "hidden", "threads",
+                 "attack_steps"):
+        if getattr(args, name) < 1:
+            fail(f"--{name.replace('_', '-')} must be >= 1, got {getattr(args, name)}")
+    if args.num_steps % args.seq_len != 0:
+        fail(f"--seq-len {args.seq_len} must divide --num-steps {args.num_steps}")
+    num_sequences = args.num_envs * args.num_steps // args.seq_len
+    if num_sequences % args.num_minibatches != 0:
+        fail(f"--num-minibatches {args.num_minibatches} must divide the {num_sequences} sequences "
+             f"(num_envs * num_steps / seq_len)")
+    if args.total_timesteps < args.num_envs * args.num_steps:
+        fail(f"--total-timesteps {args.total_timesteps} is less than one rollout ({args.num_envs * args.num_steps})")
+    positive = ("learning_rate", "max_grad_norm", "clip_coef")
+    non_negative = ("ent_coef", "vf_coef", "lambda_d", "pred_coef", "focal_gamma")
+    for name in positive + non_negative:
+        value, bound = getattr(args, name), "> 0" if name in positive else ">= 0"
+        if not (math.isfinite(value) and (value > 0 if name in positive else value >= 0)):
+            fail(f"--{name.replace('_', '-')} must be a finite number {bound}, got {value}")
+    if not math.isfinite(args.log_std_init) or not (args.target_kl is None or 0 < args.target_kl < math.inf):
+        fail(f"--log-std-init and --target-kl must be finite, --target-kl > 0, got {args.log_std_init} and "
+             f"{args.target_kl}")
+    if args.checkpoint_every < 0:
+        fail(f"--checkpoint-every must be >= 0, got {args.checkpoint_every}")
+    if not (0 <= args.gamma <= 1 and 0 <= args.gae_lambda <= 1 and 0 <= args.focal_alpha <= 1):
+        fail("--gamma, --gae-lambda and --focal-alpha must be in [0, 1]")
+
+
+def check_env(env_id):
+    """Fail with one line on an unknown env id or spaces TRIDENT cannot handle."""
+    try:
+        with warnings.catch_warnings():  # a deprecation warning would make the one line two
+            warnings.simplefilter("ignore")
+            env = gym.make(env_id)
+    except Exception as e:  # gymnasium raises several error types for a bad id
+        fail(f"--env-id {env_id!r} cannot be made: {e}")
+    obs_space, act_space = env.observation_space, env.action_space
+    env.close()
+    if not isinstance(act_space, gym.spaces.Box):
+        fail(f"--env-id {env_id}: action space {act_space} is not a Box (TRIDENT is for continuous control)")
+    if not isinstance(obs_space, gym.spaces.Box) or len(obs_space.shape) != 1:
+        fail(f"--env-id {env_id}: observation space {obs_space} is not a flat Box")
+
+
+def make_env(env_id):
+    def thunk():
+        return gym.make(env_id, disable_env_checker=True)  # checked once by check_env
+
+    return thunk
+
+
+def make_envs(env_id, num_envs, gamma):
+    """Same-step autoreset: the obs after a done is the new episode's first, the finished episode's last is
+    info["final_obs"] (gymnasium 1.x). No observation wrapper: normalization lives in the Agent (Alg. 1 note 1)."""
+    envs = gym.vector.SyncVectorEnv([make_env(env_id) for _ in range(num_envs)],
+                                    autoreset_mode=gym.vector.AutoresetMode.SAME_STEP)
+    envs = gym.wrappers.vector.RecordEpisodeStatistics(envs)  # raw returns, before reward scaling
+    envs = gym.wrappers.vector.NormalizeReward(envs, gamma=gamma)
+    return gym.wrappers.vector.ClipReward(envs, -10, 10)
+
+
+def layer_init(layer, std=np.sqrt(2), bias_const=0.0):
+    torch.nn.init.orthogonal_(layer.weight, std)
+    torch.nn.init.constant_(layer.bias, bias_const)
+    return layer
+
+
+class Agent(nn.Module):
+    """Shared LSTM backbone f_theta feeding actor, critic and the predictive detector (g_phi, d_phi).
+
+    Observations enter raw; the running normalization is part of the agent, so an attack on the raw
+    observation is differentiated through it and a checkpoint carries its statistics.
+    """
+
+    def __init__(self, obs_dim, act_dim, hidden=256, log_std_init=-1.0, clip_obs=10.0):
+        super().__init__()
+        self.obs_dim, self.act_dim, self.hidden, self.clip_obs = obs_dim, act_dim, hidden, clip_obs
+        # running mean/var of the clean raw observations (as gymnasium's NormalizeObservation)
+        self.register_buffer("obs_mean", torch.zeros(obs_dim))
+        self.register_buffer("obs_var", torch.ones(obs_dim))
+        self.register_buffer("obs_count", torch.tensor(1e-4))
+        self.lstm = nn.LSTM(obs_dim, hidden)  # f_theta
+        for name, param in self.lstm.named_parameters():
+            if "bias" in name:
+                nn.init.constant_(param, 0)
+            elif "weight" in name:
+                nn.init.orthogonal_(param, 1.0)
+        self.actor_mean = nn.Sequential(  # pi_theta: mean through tanh
+            layer_init(nn.Linear(hidden, hidden)), nn.Tanh(), layer_init(nn.Linear(hidden, act_dim), std=0.01),
+            nn.Tanh(),
+        )
+        self.actor_logstd = nn.Parameter(torch.full((1, act_dim), log_std_init))  # state-independent
+        self.critic = nn.Sequential(  # V_theta
+            layer_init(nn.Linear(hidden, hidden)), nn.Tanh(), layer_init(nn.Linear(hidden, 1), std=1.0),
+        )
+        self.predictor = nn.Sequential(  # g_phi(Phi_{t-1}) -> s_hat_t, normalized observation space
+            layer_init(nn.Linear(hidden, hidden)), nn.Tanh(), layer_init(nn.Linear(hidden, obs_dim), std=0.01)
+        )
+        self.residual_analyzer = nn.Sequential(  # d_phi(res_t) -> attack logit
+            layer_init(nn.Linear(obs_dim, 64)), nn.Tanh(), layer_init(nn.Linear(64, 64)), nn.Tanh(),
+            layer_init(nn.Linear(64, 1), std=1.0),
+        )
+
+    def normalize(self, obs_raw):
+        return torch.clamp((obs_raw - self.obs_mean) / torch.sqrt(self.obs_var + 1e-8), -self.clip_obs, self.clip_obs)
+
+    @torch.no_grad()
+    def update_obs_rms(self, obs_raw):
+        """Merge a batch (batch, obs_dim) of clean observations into the running mean and variance."""
+        batch_mean, batch_var, batch_count = obs_raw.mean(0), obs_raw.var(0, correction=0), obs_raw.shape[0]
+        delta, count = batch_mean - self.obs_mean, self.obs_count
+        total = count + batch_count
+        sum_of_squares = self.obs_var * count + batch_var * batch_count + delta**2 * count * batch_count / total
+        self.obs_var.copy_(sum_of_squares / total)
+        self.obs_mean.add_(delta * batch_count / total)
+        self.obs_count.copy_(total)
+
+    def zero_state(self, batch):
+        return tuple(torch.zeros(1, batch, self.hidden, device=self.obs_mean.device) for _ in range(2))
+
+    def step_lstm(self, obs_norm, lstm_state, episode_start):
+        """One step for a batch of envs. obs_norm (B, obs_dim), episode_start (B,) in {0, 1}.
+        The state is zeroed where a new episode starts (Alg. 1 l.13). Returns Phi_t (B, d_h), (h, c)."""
+        keep = (1.0 - episode_start).view(1, -1, 1)
+        out, lstm_state = self.lstm(obs_norm.unsqueeze(0), (lstm_state[0] * keep, lstm_state[1] * keep))
+        return out[0], lstm_state
+
+    def unroll(self, obs_norm, starts, init_state):
+        """TBPTT unroll (Alg. 1 l.19) of whole sequences from init_state, resetting where starts[t] = 1.
+        obs_norm (T, B, obs_dim), starts (T, B), init_state (1, B, d_h) x 2. Returns Phi (T, B, d_h)."""
+        features, lstm_state = [], init_state
+        for t in range(obs_norm.shape[0]):
+            phi, lstm_state = self.step_lstm(obs_norm[t], lstm_state, starts[t])
+            features.append(phi)
+        return torch.stack(features)
+
+    def get_value(self, features):
+        return self.critic(features).squeeze(-1)
+
+    def action_dist(self, features):
+        mean = self.actor_mean(features)
+        return Normal(mean, self.actor_logstd.expand_as(mean).exp())
+
+    def detect(self, prev_features, obs_norm):
+        """s_hat_t = g_phi(Phi_{t-1}); res_t = s_t - s_hat_t; logit of P(attacked) = d_phi(res_t) (Alg. 1 l.22)."""
+        obs_pred = self.predictor(prev_features)
+        residual = obs_norm - obs_pred
+        return obs_pred, residual, self.residual_analyzer(residual).squeeze(-1)
+
+
+def uniform_in_ball(rng, radius):
+    """Uniform in the box |delta_i| <= radius_i (B, obs_dim), drawn from the numpy generator the attack mask uses."""
+    return torch.from_numpy(rng.uniform(-1.0, 1.0, tuple(radius.shape))).float().to(radius.device) * radius
+
+
+def perturb(kind, agent, obs_raw, lstm_state, episode_start, radius, steps, rng):
+    """One attack for a batch of envs (B, obs_dim) that all drew `kind`: obs_raw + delta, |delta_i| <= radius_i.
+    fgsm: Alg. 1 l.7-8, one signed step on -V; pgd: `steps` signed steps of radius/steps on -V from a random start,
+    projected back on the ball; mad: the same on KL(pi(clean) || pi(attacked)); random: uniform in the ball. The
+    gradient goes through the normalization and the LSTM from each env's own state, which is not advanced."""
+    if kind == "random":
+        return obs_raw + uniform_in_ball(rng, radius)
+
+    def features(x):
+        return agent.step_lstm(agent.normalize(x), lstm_state, episode_start)[0]
+
+    with torch.enable_grad():
+        if kind == "fgsm":
+            x = obs_raw.clone().requires_grad_(True)
+            (grad,) = torch.autograd.grad(-agent.get_value(features(x)).sum(), x)  # envs independent: per-env grads
+            return obs_raw + radius * grad.sign()  # l.7's division by sqrt(Var[s]) changes no sign
+        clean_dist = agent.action_dist(features(obs_raw).detach())
+        delta = uniform_in_ball(rng, radius)
+        for _ in range(steps):
+            x = (obs_raw + delta).requires_grad_(True)
+            if kind == "mad":  # push the action distribution away from the clean one
+                objective = torch.distributions.kl_divergence(clean_dist, agent.action_dist(features(x))).sum(-1)
+            else:
+                objective = -agent.get_value(features(x))
+            (grad,) = torch.autograd.grad(objective.sum(), x)
+            delta = torch.max(torch.min(delta + radius / steps * grad.sign(), radius), -radius)  # project back
+    return obs_raw + delta
+
+
+@torch.no_grad()
+def rollout_step(agent, obs_raw, lstm_state, episode_start, attack_mask, attack_kind, attack_eps, noise_mask, args,
+                 rng):
+    """Alg. 1 l.5-10 for every env at once, under the mixture. attack_mask (B,) bool; attack_kind (B,) indices
+    into args.attacks; attack_eps (B,); noise_mask (B,) bool: sensor noise on the steps not attacked. Returns what
+    the rollout stores: the normalized observation the agent saw, the normalized clean one (the predictor's
+    target), Phi_t, the new state, a_t and y_t."""
+    agent.update_obs_rms(obs_raw)  # statistics of clean observations only
+    unit = torch.sqrt(agent.obs_var + 1e-8) if args.attack_space == "normalized" else torch.ones_like(agent.obs_var)
+    obs_seen = obs_raw.clone()
+    for k, kind in enumerate(args.attacks):  # l.6-9, one batch per attack kind
+        idx = (attack_mask & torch.from_numpy(attack_kind == k).to(attack_mask.device)).nonzero().squeeze(1)
+        if len(idx) > 0:
+            radius = attack_eps[idx, None] * unit  # (len(idx), obs_dim), raw units
+            state = (lstm_state[0][:, idx], lstm_state[1][:, idx])
+            obs_seen[idx] = perturb(kind, agent, obs_raw[idx], state, episode_start[idx], radius, args.attack_steps,
+                                    rng)
+    obs_norm, clean_norm = agent.normalize(obs_seen), agent.normalize(obs_raw)
+    attacked = (obs_norm != clean_norm).any(1)  # y_t = 1 where the agent saw a perturbation, not where one was tried
+    noisy = (noise_mask & ~attack_mask).nonzero().squeeze(1)
+    if len(noisy) > 0:  # sensor noise, clipped to the eps ball: it changes what the agent sees, not y_t
+        ball = args.eps * unit
+        noise = torch.from_numpy(rng.standard_normal((len(noisy), agent.obs_dim))).float().to(unit.device)
+        noise = noise * args.noise_std * unit
+        obs_norm[noisy] = agent.normalize(obs_raw[noisy] + torch.max(torch.min(noise, ball), -ball))
+    features, lstm_state = agent.step_lstm(obs_norm, lstm_state, episode_start)  # l.10
+    action = agent.action_dist(features).sample()  # a_t ~ pi_theta_old(Phi_t)
+    return obs_norm, clean_norm, features, lstm_state, action, attacked
+
+
+def compute_gae(rewards, values, starts, next_value, next_start, gamma, gae_lambda):
+    """Alg. 1 l.16. rewards, values, starts: (num_steps, num_envs); starts[t] = 1 when obs[t] begins an
+    episode, so the episode ended at step t - 1. Truncated steps carry their bootstrap in the reward."""
+    num_steps = rewards.shape[0]
+    advantages = torch.zeros_like(rewards)
+    lastgaelam = 0
+    for t in reversed(range(num_steps)):
+        if t == num_steps - 1:
+            nextnonterminal, nextvalues = 1.0 - next_start, next_value
+        else:
+            nextnonterminal, nextvalues = 1.0 - starts[t + 1], values[t + 1]
+        delta = rewards[t] + gamma * nextvalues * nextnonterminal - values[t]
+        advantages[t] = lastgaelam = delta + gamma * gae_lambda * nextnonterminal * lastgaelam
+    return advantages, advantages + values
+
+
+def focal_loss(logits, labels, alpha=0.25, gamma=2.0):
+    """Alg. 1 l.23, per element: alpha_t (1 - p_t)^gamma BCE, alpha on the attacked class (y = 1)."""
+    bce = F.binary_cross_entropy_with_logits(logits, labels, reduction="none")
+    p = torch.sigmoid(logits)
+    p_t = labels * p + (1 - labels) * (1 - p)
+    alpha_t = labels * alpha + (1 - labels) * (1 - alpha)
+    return alpha_t * (1 - p_t) ** gamma * bce
+
+
+def evaluate_sequences(agent, unroll, obs_norm, starts, actions, init_state):
+    """The update's forward over whole TBPTT sequences (T, B, ...): features, log-probs, entropy, values."""
+    features = unroll(agent, obs_norm, starts, init_state)
+    dist = agent.action_dist(features)
+    return features, dist.log_prob(actions).sum(-1), dist.entropy().sum(-1), agent.get_value(features)
+
+
+def save_checkpoint(path, agent, args, global_step, iteration, resume=None):
+    """Atomic: write a temp file then rename, so a crash leaves the last good checkpoint. resume: what --resume
+    needs besides the agent (optimizer, reward normalizer, random states)."""
+    import mujoco
+
+    checkpoint = {
+        "algo": ALGO,
+        "args": asdict(args),
+        "state_dict": {k: v.cpu() for k, v in agent.state_dict().items()},
+        "obs_rms": {"mean": agent.obs_mean.cpu(), "var": agent.obs_var.cpu(), "count": agent.obs_count.cpu()},
+        "env_id": args.env_id,
+        "obs_dim": agent.obs_dim,
+        "act_dim": agent.act_dim,
+        "hidden": agent.hidden,
+        "clip_obs": agent.clip_obs,
+        "versions": {"torch": str(torch.__version__), "gymnasium": str(gym.__version__),
+                     "mujoco": str(mujoco.__version__), "numpy": str(np.__version__), "python": sys.version.split()[0]},
+        "global_step": global_step,
+        "iteration": iteration,
+        "resume": resume,
+    }
+    tmp = f"{path}.tmp"
+    torch.save(checkpoint, tmp)
+    os.replace(tmp, path)
+
+
+def resume_state(optimizer, envs, attack_rng):
+    """What --resume restores besides the agent, as tensors and plain values (weights_only=True reads them)."""
+    reward_rms = envs.env.return_rms  # ClipReward(NormalizeReward(...)): the reward scaling's running variance
+    numpy_state = np.random.get_state()
+    return {"optimizer": optimizer.state_dict(),
+            "reward_rms": {key: float(getattr(reward_rms, key)) for key in ("mean", "var", "count")},
+            "torch_rng": torch.get_rng_state(), "python_rng": list(random.getstate()[1]),
+            "numpy_rng": {"keys": torch.from_numpy(numpy_state[1].astype(np.int64)), "pos": int(numpy_state[2])},
+            "attack_rng": attack_rng.bit_generator.state}
+
+
+def restore_state(state, optimizer, envs, attack_rng):
+    optimizer.load_state_dict(state["optimizer"])
+    reward_rms = envs.env.return_rms
+    reward_rms.mean, reward_rms.var, reward_rms.count = (state["reward_rms"][k] for k in ("mean", "var", "count"))
+    torch.set_rng_state(state["torch_rng"])
+    random.setstate((3, tuple(state["python_rng"]), None))
+    np.random.set_state(("MT19937", state["numpy_rng"]["keys"].numpy().astype(np.uint32), state["numpy_rng"]["pos"]))
+    attack_rng.bit_generator.state = state["attack_rng"]
+
+
+def load_resume(path):
+    """The checkpoint --resume names, or one line and exit 2 if it cannot be resumed."""
+    try:
+        checkpoint = torch.load(path, map_location="cpu", weights_only=True)
+    except Exception as e:  # missing, truncated, corrupt, foreign
+        fail(f"--resume {path}: not a readable checkpoint ({type(e).__name__})")
+    if not isinstance(checkpoint, dict) or checkpoint.get("algo") != ALGO or not checkpoint.get("resume"):
+        fail(f"--resume {path}: not a resumable {ALGO} checkpoint")
+    if not isinstance(checkpoint.get("args"), dict) or not set(checkpoint["args"]) <= set(Args.__dataclass_fields__):
+        fail(f"--resume {path}: its args are not this script's flags")
+    return checkpoint
+
+
+def load_agent(path):
+    """Rebuild an Agent from a checkpoint (data only: weights_only=True). Returns (agent, checkpoint)."""
+    checkpoint = torch.load(path, map_location="cpu", weights_only=True)
+    if not isinstance(checkpoint, dict) or checkpoint.get("algo") != ALGO:
+        raise ValueError(f"{path} is not a {ALGO} checkpoint")
+    clip_obs = checkpoint.get("clip_obs", 10.0)  # checkpoints from before clip_obs was saved used 10
+    log_std_init = checkpoint["args"]["log_std_init"]
+    agent = Agent(checkpoint["obs_dim"], checkpoint["act_dim"], checkpoint["hidden"], log_std_init, clip_obs)
+    agent.load_state_dict(checkpoint["state_dict"])
+    return agent.eval(), checkpoint
+
+
+if __name__ == "__main__":
+    args = parse_args()
+    resumed = load_resume(args.resume) if args.resume else None
+    if resumed:  # the run goes on with its own flags, in its own folder
+        args = Args(**{**resumed["args"], "resume": args.resume})
+    check_args(args)
+    check_env(args.env_id)
+    args.batch_size = args.num_envs * args.num_steps
+    num_sequences = args.batch_size // args.seq_len
+    sequences_per_minibatch = num_sequences // args.num_minibatches
+    args.minibatch_size = sequences_per_minibatch * args.seq_len
+    args.num_iterations = args.total_timesteps // args.batch_size
+    run_name = f"{args.env_id}__{args.exp_name}__{args.seed}__{int(time.time())}"
+    run_dir = os.path.dirname(os.path.abspath(args.resume)) if resumed else os.path.join("runs", run_name)
+    if args.track or args.save_model:
+        os.makedirs(run_dir, exist_ok=True)
+    checkpoint_path = args.resume if resumed else os.path.join(run_dir, "trident.pt")
+    writer = None
+    if args.track:
+        from torch.utils.tensorboard import SummaryWriter
+
+        purge_step = resumed["global_step"] + 1 if resumed else None  # drop the events logged after the checkpoint
+        writer = SummaryWriter(run_dir, purge_step=purge_step)
+        table = "\n".join(f"|{key}|{value}|" for key, value in vars(args).items())
+        writer.add_text("hyperparameters", f"|param|value|\n|-|-|\n{table}")
+
+    # TRY NOT TO MODIFY: seeding
+    random.seed(args.seed)
+    np.random.seed(args.seed)
+    torch.manual_seed(args.seed)
+    torch.backends.cudnn.deterministic = args.torch_deterministic
+    torch.set_num_threads(args.threads)
+    torch.distributions.Distribution.set_default_validate_args(False)  # per-step argument checks prove nothing here
+    attack_rng = np.random.default_rng(args.seed)
+    device = torch.device("cuda" if torch.cuda.is_available() and args.cuda else "cpu")
+
+    # env setup
+    envs = make_envs(args.env_id, args.num_envs, args.gamma)
+    obs_dim, act_dim = envs.single_observation_space.shape[0], envs.single_action_space.shape[0]
+    action_low, action_high = envs.single_action_space.low, envs.single_action_space.high
+
+    agent = Agent(obs_dim, act_dim, args.hidden, args.log_std_init).to(device)  # Alg. 1 l.1
+    optimizer = torch.optim.Adam(agent.parameters(), lr=args.learning_rate, eps=1e-5, fused=True)  # one kernel per step
+    global_step, start_iteration = 0, 1
+    if resumed:  # the agent, optimizer, normalizers and random states where the checkpoint left them
+        try:
+            agent.load_state_dict(resumed["state_dict"])
+            restore_state(resumed["resume"], optimizer, envs, attack_rng)
+            global_step, start_iteration = resumed["global_step"], resumed["iteration"] + 1
+        except (KeyError, ValueError, TypeError, RuntimeError) as e:
+            fail(f"--resume {args.resume}: does not fit this agent ({type(e).__name__})")
+    # The unroll the update runs: Agent.unroll, or accel/'s fused one where it gives the same numbers on this agent
+    # (accel checks that now, and prints one line where it steps aside).
+    unroll_fn = Agent.unroll
+    if args.accel == "auto" and accel is None:
+        print("accelerator absent (no accel/ beside the script): running the readable PyTorch path", file=sys.stderr)
+    elif args.accel == "auto":
+        unroll_fn = accel.attach_unroll(agent, Agent.unroll)
+
+    # ALGO Logic: storage setup. Convention: starts[t] = 1 when obs[t] is the first observation of an
+    # episode (the previous one ended at t - 1, by termination or by truncation). A truncated episode is
+    # not terminal: its step reward gets gamma * V(final_obs) added, so GAE may then cut at the boundary.
+    obs = torch.zeros((args.num_steps, args.num_envs, obs_dim), device=device)  # normalized, as seen (l.12)
+    clean_obs = torch.zeros((args.num_steps, args.num_envs, obs_dim), device=device)  # the predictor's target
+    actions = torch.zeros((args.num_steps, args.num_envs, act_dim), device=device)
+    rewards = torch.zeros((args.num_steps, args.num_envs), device=device)
+    starts = torch.zeros((args.num_steps, args.num_envs), device=device)
+    attack_labels = torch.zeros((args.num_steps, args.num_envs), device=device)  # y_t
+    rollout_features = torch.zeros((args.num_steps, args.num_envs, args.hidden), device=device)  # Phi_t
+    num_chunks = args.num_steps // args.seq_len
+    chunk_h = torch.zeros((num_chunks, args.num_envs, args.hidden), device=device)  # state entering each sequence
+    chunk_c = torch.zeros((num_chunks, args.num_envs, args.hidden), device=device)
+
+    def to_sequences(x):  # (num_steps, num_envs, ...) -> (seq_len, num_sequences, ...); env e chunk k: k * num_envs + e
+        x = x.reshape(num_chunks, args.seq_len, args.num_envs, *x.shape[2:]).transpose(0, 1)
+        return x.reshape(args.seq_len, num_sequences, *x.shape[3:])
+
+    # TRY NOT TO MODIFY: start the game
+    start_time, start_step = time.time(), global_step
+    rollout_seconds = update_seconds = 0.0
+    first_seed = args.seed + (start_iteration - 1) * args.num_envs  # a resumed run starts new episodes
+    next_obs_np, _ = envs.reset(seed=[first_seed + i for i in range(args.num_envs)])
+    next_obs = torch.as_tensor(next_obs_np, dtype=torch.float32, device=device)
+    next_start = torch.ones(args.num_envs, device=device)
+    lstm_state = agent.zero_state(args.num_envs)  # h_0 = 0 (Alg. 1 l.3)
+    prev_features = torch.zeros(args.num_envs, args.hidden, device=device)  # Phi_{t-1} at the first step
+    episodic_returns = []
+
+    for iteration in range(start_iteration, args.num_iterations + 1):  # Alg. 1 l.2
+        if args.anneal_lr:
+            frac = 1.0 - (iteration - 1.0) / args.num_iterations
+            optimizer.param_groups[0]["lr"] = frac * args.learning_rate
+        first_prev_features = prev_features
+        iteration_start = time.time()
+
+        # ---- Rollout with FGSM attacks (Alg. 1 l.4-15) ----
+        for step in range(args.num_steps):
+            global_step += args.num_envs
+            if step % args.seq_len == 0:
+                chunk_h[step // args.seq_len], chunk_c[step // args.seq_len] = lstm_state[0][0], lstm_state[1][0]
+            attack_mask = torch.from_numpy(attack_rng.random(args.num_envs) < args.p_attack).to(device)  # l.6
+            # each attacked env's attack and eps, each clean env's sensor noise (a piece that is off draws nothing)
+            attack_kind = attack_rng.integers(len(args.attacks), size=args.num_envs) if len(args.attacks) > 1 else \
+                np.zeros(args.num_envs, dtype=np.int64)
+            attack_eps = torch.full((args.num_envs,), args.eps) if args.eps_range is None else \
+                torch.from_numpy(attack_rng.uniform(*args.eps_range, size=args.num_envs)).float()
+            noise_mask = torch.from_numpy(attack_rng.random(args.num_envs) < args.noise_prob) if args.noise_prob > 0 \
+                else torch.zeros(args.num_envs, dtype=torch.bool)
+            attack_eps, noise_mask = attack_eps.to(device), noise_mask.to(device)
+            # l.7-10: the attacks where attacked, the LSTM step on what the agent sees, a_t; into the storage (l.12)
+            obs[step], clean_obs[step], rollout_features[step], lstm_state, actions[step], attack_labels[step] = \
+                rollout_step(agent, next_obs, lstm_state, next_start, attack_mask, attack_kind, attack_eps,
+                             noise_mask, args, attack_rng)
+            starts[step] = next_start
+
+            # TRY NOT TO MODIFY: execute the game and log data (l.11)
+            action = actions[step].cpu().numpy().clip(action_low, action_high)
+            next_obs_np, reward, terminations, truncations, infos = envs.step(action)
+            reward = torch.as_tensor(reward, dtype=torch.float32, device=device)
+            idx = np.nonzero(truncations & ~terminations)[0]  # a time-limit cut: bootstrap with V(final_obs)
+            if len(idx) > 0:  # under the episode's own state (an env that also terminated gets no bootstrap)
+                final_obs = torch.as_tensor(np.stack(infos["final_obs"][idx]), dtype=torch.float32, device=device)
+                with torch.no_grad():
+                    final_state = (lstm_state[0][:, idx], lstm_state[1][:, idx])
+                    no_start = torch.zeros(len(idx), device=device)
+                    final_features, _ = agent.step_lstm(agent.normalize(final_obs), final_state, no_start)
+                    reward[idx] += args.gamma * agent.get_value(final_features)
+            rewards[step] = reward
+            next_obs = torch.as_tensor(next_obs_np, dtype=torch.float32, device=device)
+            next_done = np.logical_or(terminations, truncations)
+            next_start = torch.as_tensor(next_done, dtype=torch.float32, device=device)  # l.13: h reset next step
+            if "episode" in infos:
+                finished = infos["_episode"]
+                for r, l in zip(infos["episode"]["r"][finished], infos["episode"]["l"][finished]):
+                    episodic_returns.append(float(r))
+                    if writer:
+                        writer.add_scalar("charts/episodic_return", r, global_step)
+                        writer.add_scalar("charts/episodic_length", l, global_step)
+        prev_features = rollout_features[-1].clone()  # the storage is overwritten by the next rollout
+        rollout_seconds += time.time() - iteration_start
+
+        with torch.no_grad():
+            # ---- Detection during the rollout (logged, never acted on): Phi_{t-1} with full history ----
+            prev_phi = torch.cat([first_prev_features[None], rollout_features[:-1]])  # (num_steps, num_envs, d_h)
+            _, residual, logits = agent.detect(prev_phi, obs)
+            has_prev = starts == 0  # no Phi_{t-1} of the same episode at an episode start
+            flagged, truth = (logits > 0)[has_prev], attack_labels[has_prev].bool()
+            tp, fp = (flagged & truth).sum().item(), (flagged & ~truth).sum().item()
+            tn, fn = (~flagged & ~truth).sum().item(), (~flagged & truth).sum().item()
+            residual_norm = residual.norm(dim=-1)[has_prev]
+            det_accuracy = (tp + tn) / max(tp + tn + fp + fn, 1)
+
+            # ---- v_t and log pi_old(a_t) of the acting policy (l.10, 12), and GAE (l.16) ----
+            values = agent.get_value(rollout_features)  # (num_steps, num_envs)
+            logprobs = agent.action_dist(rollout_features).log_prob(actions).sum(-1)
+            next_features, _ = agent.step_lstm(agent.normalize(next_obs), lstm_state, next_start)
+            next_value = agent.get_value(next_features)
+            advantages, returns = compute_gae(rewards, values, starts, next_value, next_start, args.gamma,
+                                              args.gae_lambda)
+
+        # ---- the batch as whole TBPTT sequences (seq_len, num_sequences, ...) ----
+        b_obs, b_clean_obs, b_actions = to_sequences(obs), to_sequences(clean_obs), to_sequences(actions)
+        b_starts, b_labels, b_logprobs = to_sequences(starts), to_sequences(attack_labels), to_sequences(logprobs)
+        b_values, b_advantages, b_returns = to_sequences(values), to_sequences(advantages), to_sequences(returns)
+        if args.tbptt_init == "stored":  # (num_chunks, num_envs, d_h) -> (1, num_sequences, d_h), same order
+            b_init = (chunk_h.reshape(1, num_sequences, args.hidden), chunk_c.reshape(1, num_sequences, args.hidden))
+        else:  # Alg. 1 l.19 as written: a fresh zero state per sequence
+            b_init = agent.zero_state(num_sequences)
+        # the predictor needs Phi_{t-1} of the same episode inside the sequence
+        b_has_prev = torch.cat([torch.zeros(1, num_sequences, device=device), 1.0 - b_starts[1:]])
+
+        # ---- Optimizing the policy, value and detector (Alg. 1 l.17-29) ----
+        update_start = time.time()
+        seq_inds = np.arange(num_sequences)
+        clipfracs = []
+        for epoch in range(args.update_epochs):
+            np.random.shuffle(seq_inds)
+            for start in range(0, num_sequences, sequences_per_minibatch):
+                mb = seq_inds[start : start + sequences_per_minibatch]  # whole sequences (l.18)
+                mb_init = (b_init[0][:, mb], b_init[1][:, mb])
+                features, newlogprob, entropy, newvalue = evaluate_sequences(
+                    agent, unroll_fn, b_obs[:, mb], b_starts[:, mb], b_actions[:, mb], mb_init)  # l.19
+                # cap: a ratio above e^20 (an action the old policy all but excluded) carries no gradient, not NaN
+                logratio = (newlogprob - b_logprobs[:, mb]).clamp(max=20.0)
+                ratio = logratio.exp()
+                with torch.no_grad():
+                    old_approx_kl = (-logratio).mean()
+                    approx_kl = ((ratio - 1) - logratio).mean()
+                    clipfracs += [((ratio - 1.0).abs() > args.clip_coef).float().mean().item()]
+                    if epoch == 0 and start == 0:  # 0 up to float error with --tbptt-init stored (tested)
+                        first_ratio_error = (ratio - 1.0).abs().max().item()
+
+                mb_advantages = b_advantages[:, mb]
+                if args.norm_adv:
+                    mb_advantages = (mb_advantages - mb_advantages.mean()) / (mb_advantages.std() + 1e-8)
+
+                # Policy loss (l.20)
+                pg_loss1 = -mb_advantages * ratio
+                pg_loss2 = -mb_advantages * torch.clamp(ratio, 1 - args.clip_coef, 1 + args.clip_coef)
+                pg_loss = torch.max(pg_loss1, pg_loss2).mean()
+                entropy_loss = entropy.mean()
+
+                # Value loss (l.21)
+                if args.clip_vloss:
+                    v_loss_unclipped = (newvalue - b_returns[:, mb]) ** 2
+                    v_clipped = b_values[:, mb] + torch.clamp(newvalue - b_values[:, mb], -args.clip_coef,
+                                                              args.clip_coef)
+                    v_loss_clipped = (v_clipped - b_returns[:, mb]) ** 2
+                    v_loss = 0.5 * torch.max(v_loss_unclipped, v_loss_clipped).mean()
+                else:
+                    v_loss = 0.5 * ((newvalue - b_returns[:, mb]) ** 2).mean()
+
+                # Detection loss (l.22-25): s_hat_t from detach(Phi_{t-1}), t = 1..T-1 of each sequence
+                obs_pred, _, det_logits = agent.detect(features[:-1].detach(), b_obs[1:, mb])
+                has_prev = b_has_prev[1:, mb]
+                num_valid = has_prev.sum().clamp(min=1)
+                focal = focal_loss(det_logits, b_labels[1:, mb], args.focal_alpha, args.focal_gamma)
+                focal = (focal * has_prev).sum() / num_valid
+                pred_loss = (((obs_pred - b_clean_obs[1:, mb]) ** 2).mean(-1) * has_prev).sum() / num_valid
+                detect_loss = focal + args.pred_coef * pred_loss
+
+                # l.26
+                loss = pg_loss - args.ent_coef * entropy_loss + v_loss * args.vf_coef + args.lambda_d * detect_loss
+                if not torch.isfinite(loss):
+                    print(f"error: non-finite loss at iteration {iteration} (policy {pg_loss.item()}, "
+                          f"value {v_loss.item()}, detect {detect_loss.item()}); stopping, the last good checkpoint "
+                          "is kept", file=sys.stderr)
+                    sys.exit(1)
+
+                optimizer.zero_grad()  # l.27
+                loss.backward()
+                nn.utils.clip_grad_norm_(agent.parameters(), args.max_grad_norm, foreach=True)
+                optimizer.step()
+
+            if args.target_kl is not None and approx_kl > args.target_kl:
+                break
+        update_seconds += time.time() - update_start
+
+        y_pred, y_true = b_values.flatten().cpu().numpy(), b_returns.flatten().cpu().numpy()
+        var_y = np.var(y_true)
+        explained_var = np.nan if var_y == 0 else 1 - np.var(y_true - y_pred) / var_y
+        sps = int((global_step - start_step) / (time.time() - start_time))
+        recent_return = np.mean(episodic_returns[-10:]) if episodic_returns else float("nan")
+
+        # TRY NOT TO MODIFY: record rewards for plotting purposes
+        if writer:
+            writer.add_scalar("charts/learning_rate", optimizer.param_groups[0]["lr"], global_step)
+            writer.add_scalar("losses/value_loss", v_loss.item(), global_step)
+            writer.add_scalar("losses/policy_loss", pg_loss.item(), global_step)
+            writer.add_scalar("losses/entropy", entropy_loss.item(), global_step)
+            writer.add_scalar("losses/old_approx_kl", old_approx_kl.item(), global_step)
+            writer.add_scalar("losses/approx_kl", approx_kl.item(), global_step)
+            writer.add_scalar("losses/first_minibatch_ratio_error", first_ratio_error, global_step)
+            writer.add_scalar("losses/clipfrac", np.mean(clipfracs), global_step)
+            writer.add_scalar("losses/explained_variance", explained_var, global_step)
+            writer.add_scalar("losses/focal_loss", focal.item(), global_step)
+            writer.add_scalar("losses/pred_loss", pred_loss.item(), global_step)
+            writer.add_scalar("detection/accuracy", det_accuracy, global_step)
+            writer.add_scalar("detection/precision", tp / max(tp + fp, 1), global_step)
+            writer.add_scalar("detection/recall", tp / max(tp + fn, 1), global_step)
+            writer.add_scalar("detection/false_positive_rate", fp / max(fp + tn, 1), global_step)
+            if (~truth).any():
+                writer.add_scalar("detection/residual_norm_clean", residual_norm[~truth].mean().item(), global_step)
+            if truth.any():
+                writer.add_scalar("detection/residual_norm_attacked", residual_norm[truth].mean().item(), global_step)
+            writer.add_scalar("charts/SPS", sps, global_step)
+        print(f"iter {iteration}/{args.num_iterations} step {global_step} return {recent_return:.1f} "
+              f"det_acc {det_accuracy:.3f} SPS {sps}", flush=True)
+
+        if args.save_model and args.checkpoint_every and iteration % args.checkpoint_every == 0:
+            save_checkpoint(checkpoint_path, agent, args, global_step, iteration,
+                            resume_state(optimizer, envs, attack_rng))
+
+    if args.save_model:
+        save_checkpoint(checkpoint_path, agent, args, global_step, args.num_iterations,
+                        resume_state(optimizer, envs, attack_rng))
+        print(f"model saved to {checkpoint_path}")
+    print(f"seconds: rollout {rollout_seconds:.2f} update {update_seconds:.2f} total {time.time() - start_time:.2f}")
+    envs.close()
+    if writer:
+        writer.close()
