@@ -144,3 +144,23 @@ def test_eps_out_of_range_is_refused(name, tmp_path):
     result = subprocess.run([sys.executable, script(f"{name}.py"), "--eps", "inf"], cwd=tmp_path, capture_output=True,
                             text=True, timeout=120)
     assert result.returncode == 2 and "--eps must be a finite number >= 0" in result.stderr
+
+
+@pytest.mark.parametrize("env_id", ["Hopper-v5", "Walker2d-v5", "Ant-v5"])
+def test_a_terminating_mujoco_task_trains_and_evaluates_episodes_that_end_early(env_id, tmp_path):
+    """Hopper, Walker2d and Ant end an episode when the body falls: the rollout then starts the next episode with
+    no bootstrap (test_gae.py), and eval.py scores each episode to its own end."""
+    result = subprocess.run([sys.executable, script("trident_ppo_lstm.py"), *TINY["trident_ppo_lstm"], "--env-id",
+                             env_id, "--threads", "1"], cwd=tmp_path, capture_output=True, text=True, timeout=600)
+    assert result.returncode == 0, result.stderr
+    (checkpoint,) = glob.glob(str(tmp_path / "runs" / "*" / "trident.pt"))
+    out = tmp_path / "eval.json"
+    evaluated = subprocess.run([sys.executable, script("eval.py"), checkpoint, "--episodes", "4", "--attack", "none",
+                                "--calibration-episodes", "1", "--json", str(out), "--no-progress"], cwd=tmp_path,
+                               capture_output=True, text=True, timeout=600)
+    assert evaluated.returncode == 0, evaluated.stderr
+    (row,) = json.loads(out.read_text())["checkpoints"][0]["results"]
+    assert row["episodes"] == 4 and all(1 <= n <= 1000 for n in row["lengths"])
+    if env_id != "Ant-v5":  # an untrained hopper or walker falls within the first few hundred steps
+        assert max(row["lengths"]) < 1000
+    assert sum(row["lengths"]) - 4 == row["detection"]["steps"]  # every step but each episode's first is scored
