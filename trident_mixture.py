@@ -296,6 +296,18 @@ class Agent(nn.Module):
         out, lstm_state = self.lstm(obs_norm.unsqueeze(0), (lstm_state[0] * keep, lstm_state[1] * keep))
         return out[0], lstm_state
 
+    def step_lstm_cell(self, obs_norm, lstm_state, episode_start):
+        """Phi_t of step_lstm, written out as the LSTM cell's equations on the same weights: equal up to float
+        rounding (tested), and its backward is a few matmuls, several times cheaper than nn.LSTM's for one step
+        (the inner steps of pgd and mad)."""
+        keep = (1.0 - episode_start).view(-1, 1)
+        h, c = lstm_state[0][0] * keep, lstm_state[1][0] * keep
+        gates = F.linear(obs_norm, self.lstm.weight_ih_l0, self.lstm.bias_ih_l0) + F.linear(
+            h, self.lstm.weight_hh_l0, self.lstm.bias_hh_l0)
+        i, f, g, o = gates.chunk(4, dim=1)  # PyTorch's gate order
+        c = torch.sigmoid(f) * c + torch.sigmoid(i) * torch.tanh(g)
+        return torch.sigmoid(o) * torch.tanh(c)
+
     def unroll(self, obs_norm, starts, init_state):
         """TBPTT unroll (Alg. 1 l.19) of whole sequences from init_state, resetting where starts[t] = 1.
         obs_norm (T, B, obs_dim), starts (T, B), init_state (1, B, d_h) x 2. Returns Phi (T, B, d_h)."""
@@ -324,33 +336,42 @@ def uniform_in_ball(rng, radius):
     return torch.from_numpy(rng.uniform(-1.0, 1.0, tuple(radius.shape))).float().to(radius.device) * radius
 
 
-def perturb(kind, agent, obs_raw, lstm_state, episode_start, radius, steps, rng):
-    """One attack for a batch of envs (B, obs_dim) that all drew `kind`: obs_raw + delta, |delta_i| <= radius_i.
-    fgsm: Alg. 1 l.7-8, one signed step on -V; pgd: `steps` signed steps of radius/steps on -V from a random start,
-    projected back on the ball; mad: the same on KL(pi(clean) || pi(attacked)); random: uniform in the ball. The
-    gradient goes through the normalization and the LSTM from each env's own state, which is not advanced."""
-    if kind == "random":
-        return obs_raw + uniform_in_ball(rng, radius)
-
-    def features(x):
-        return agent.step_lstm(agent.normalize(x), lstm_state, episode_start)[0]
-
-    with torch.enable_grad():
-        if kind == "fgsm":
-            x = obs_raw.clone().requires_grad_(True)
-            (grad,) = torch.autograd.grad(-agent.get_value(features(x)).sum(), x)  # envs independent: per-env grads
-            return obs_raw + radius * grad.sign()  # l.7's division by sqrt(Var[s]) changes no sign
-        clean_dist = agent.action_dist(features(obs_raw).detach())
-        delta = uniform_in_ball(rng, radius)
-        for _ in range(steps):
-            x = (obs_raw + delta).requires_grad_(True)
-            if kind == "mad":  # push the action distribution away from the clean one
-                objective = torch.distributions.kl_divergence(clean_dist, agent.action_dist(features(x))).sum(-1)
-            else:
-                objective = -agent.get_value(features(x))
-            (grad,) = torch.autograd.grad(objective.sum(), x)
-            delta = torch.max(torch.min(delta + radius / steps * grad.sign(), radius), -radius)  # project back
-    return obs_raw + delta
+def perturb(agent, obs_raw, lstm_state, episode_start, radius, kinds, steps, rng):
+    """The attacks for a batch of envs (B, obs_dim), env i attacked by kinds[i]: obs_raw + delta, |delta_i| <= radius_i.
+    fgsm: Alg. 1 l.7-8, one signed step on -V; random: uniform in the ball; pgd: `steps` signed steps of radius/steps
+    on -V from a random start, projected back on the ball; mad: the same on KL(pi(clean) || pi(attacked)). pgd and
+    mad share each step's backward (an env's gradient is its own objective's: envs are independent). The gradient
+    goes through the normalization and the LSTM from each env's own state, which is not advanced."""
+    obs_seen = obs_raw.clone()
+    for name in ("random", "fgsm", "iterative"):
+        idx = torch.tensor([kind == name or (name == "iterative" and kind in ("pgd", "mad")) for kind in kinds],
+                           device=obs_raw.device).nonzero().squeeze(1)
+        if len(idx) == 0:
+            continue
+        obs, r, start = obs_raw[idx], radius[idx], episode_start[idx]
+        state = (lstm_state[0][:, idx], lstm_state[1][:, idx])
+        if name == "random":
+            obs_seen[idx] = obs + uniform_in_ball(rng, r)
+            continue
+        with torch.enable_grad():
+            if name == "fgsm":
+                x = obs.clone().requires_grad_(True)
+                features, _ = agent.step_lstm(agent.normalize(x), state, start)
+                (grad,) = torch.autograd.grad(-agent.get_value(features).sum(), x)  # envs independent: own grads
+                obs_seen[idx] = obs + r * grad.sign()  # l.7's division by sqrt(Var[s]) changes no sign
+                continue
+            is_mad = torch.tensor([kinds[i] == "mad" for i in idx.tolist()], device=obs_raw.device)
+            clean_dist = agent.action_dist(agent.step_lstm_cell(agent.normalize(obs), state, start))
+            delta = uniform_in_ball(rng, r)  # random start in the ball
+            for _ in range(steps):
+                x = (obs + delta).requires_grad_(True)
+                features = agent.step_lstm_cell(agent.normalize(x), state, start)
+                kl = torch.distributions.kl_divergence(clean_dist, agent.action_dist(features)).sum(-1)
+                objective = torch.where(is_mad, kl, -agent.get_value(features))  # mad: move the actions; pgd: lower V
+                (grad,) = torch.autograd.grad(objective.sum(), x)
+                delta = torch.max(torch.min(delta + r / steps * grad.sign(), r), -r)  # project back on the ball
+            obs_seen[idx] = obs + delta
+    return obs_seen
 
 
 @torch.no_grad()
@@ -362,14 +383,9 @@ def rollout_step(agent, obs_raw, lstm_state, episode_start, attack_mask, attack_
     target), Phi_t, the new state, a_t and y_t."""
     agent.update_obs_rms(obs_raw)  # statistics of clean observations only
     unit = torch.sqrt(agent.obs_var + 1e-8) if args.attack_space == "normalized" else torch.ones_like(agent.obs_var)
-    obs_seen = obs_raw.clone()
-    for k, kind in enumerate(args.attacks):  # l.6-9, one batch per attack kind
-        idx = (attack_mask & torch.from_numpy(attack_kind == k).to(attack_mask.device)).nonzero().squeeze(1)
-        if len(idx) > 0:
-            radius = attack_eps[idx, None] * unit  # (len(idx), obs_dim), raw units
-            state = (lstm_state[0][:, idx], lstm_state[1][:, idx])
-            obs_seen[idx] = perturb(kind, agent, obs_raw[idx], state, episode_start[idx], radius, args.attack_steps,
-                                    rng)
+    kinds = [args.attacks[k] if attacked else "none" for k, attacked in zip(attack_kind, attack_mask.tolist())]
+    radius = attack_eps[:, None] * unit  # (B, obs_dim), raw units
+    obs_seen = perturb(agent, obs_raw, lstm_state, episode_start, radius, kinds, args.attack_steps, rng)  # l.6-9
     obs_norm, clean_norm = agent.normalize(obs_seen), agent.normalize(obs_raw)
     attacked = (obs_norm != clean_norm).any(1)  # y_t = 1 where the agent saw a perturbation, not where one was tried
     noisy = (noise_mask & ~attack_mask).nonzero().squeeze(1)

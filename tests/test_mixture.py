@@ -35,11 +35,41 @@ def value(agent, obs, state, start):
 def test_every_training_attack_stays_in_its_own_eps_ball(kind):
     agent, obs, state, start = live_agent()
     radius = torch.linspace(0.05, 0.2, NUM_ENVS)[:, None] * torch.rand(1, OBS_DIM).add(0.5)  # per env and dim
-    attacked = mixture.perturb(kind, agent, obs, state, start, radius, 10, np.random.default_rng(0))
+    attacked = mixture.perturb(agent, obs, state, start, radius, [kind] * NUM_ENVS, 10, np.random.default_rng(0))
     delta = (attacked - obs).abs()
     assert torch.all(delta <= radius + 1e-6) and torch.all(delta.amax(1) > 0)
     if kind in ("fgsm", "pgd"):  # both climb down the value
         assert torch.all(value(agent, attacked, state, start) < value(agent, obs, state, start))
+
+
+def test_a_mixed_batch_attacks_each_env_as_it_would_alone():
+    """pgd and mad share their steps' backward; each env still gets its own attack, and an env not attacked none."""
+    agent, obs, state, start = live_agent()
+    radius = torch.full((NUM_ENVS, OBS_DIM), 0.15)
+    kinds = ["pgd", "mad", "none", "fgsm", "mad", "pgd", "random", "none"]
+    mixed = mixture.perturb(agent, obs, state, start, radius, kinds, 10, np.random.default_rng(3))
+    assert torch.equal(mixed[[2, 7]], obs[[2, 7]])
+    for i, kind in enumerate(kinds):
+        if kind in ("pgd", "mad", "fgsm"):  # deterministic given the start; random starts differ with the draws
+            alone_rng = np.random.default_rng(3)
+            if kind != "fgsm":  # give the env alone the random start it drew in the batch (after the random attack's)
+                alone_rng.uniform(-1.0, 1.0, (kinds.count("random"), OBS_DIM))
+                starts = alone_rng.uniform(-1.0, 1.0, (sum(k in ("pgd", "mad") for k in kinds), OBS_DIM))
+                alone_rng = FixedStart(starts[[j for j, k in enumerate(kinds) if k in ("pgd", "mad")].index(i)])
+            one = lambda t: t[i : i + 1]  # noqa: E731
+            alone = mixture.perturb(agent, one(obs), (state[0][:, i : i + 1], state[1][:, i : i + 1]), one(start),
+                                    one(radius), [kind], 10, alone_rng)
+            torch.testing.assert_close(alone, one(mixed), rtol=0, atol=1e-5)
+
+
+class FixedStart:
+    """A stand-in generator that hands out one given random start."""
+
+    def __init__(self, start):
+        self.start = start
+
+    def uniform(self, low, high, shape):
+        return self.start.reshape(shape)
 
 
 def test_mad_moves_the_actions_further_than_random_noise_in_the_same_ball():
@@ -47,7 +77,7 @@ def test_mad_moves_the_actions_further_than_random_noise_in_the_same_ball():
     radius = torch.full((NUM_ENVS, OBS_DIM), 0.3)
 
     def action_shift(kind):
-        x = mixture.perturb(kind, agent, obs, state, start, radius, 10, np.random.default_rng(1))
+        x = mixture.perturb(agent, obs, state, start, radius, [kind] * NUM_ENVS, 10, np.random.default_rng(1))
         with torch.no_grad():
             mean = lambda o: agent.action_dist(agent.step_lstm(agent.normalize(o), state, start)[0]).mean  # noqa
             return (mean(x) - mean(obs)).norm(dim=1)
@@ -166,3 +196,12 @@ def test_correct_reports_the_repaired_steps_and_refuses_a_detector_without_a_pre
                              text=True, timeout=120)
     assert refused.returncode == 2 and "no detector that predicts" in refused.stderr
     assert len(refused.stderr.strip().splitlines()) == 1
+
+
+def test_the_lstm_cell_the_inner_attack_steps_use_is_the_agents_lstm():
+    agent, obs, state, _ = live_agent()
+    start = torch.tensor([0.0, 1.0] * (NUM_ENVS // 2))  # the state is reset where an episode starts, in both
+    with torch.no_grad():
+        expected, _ = agent.step_lstm(agent.normalize(obs), state, start)
+        torch.testing.assert_close(agent.step_lstm_cell(agent.normalize(obs), state, start), expected, rtol=0,
+                                   atol=1e-6)
