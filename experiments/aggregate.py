@@ -116,6 +116,17 @@ def balanced_accuracy(run):
     return None if d is None or d["recall"] is None else (d["recall"] + 1.0 - d["false_positive_rate"]) / 2
 
 
+def calibrated(run, key):
+    """recall or false_positive_rate at eval.py's calibrated threshold (None without a detector or calibration)."""
+    cal = run["detection"] and run["detection"]["calibrated"]
+    return None if not cal else cal[key]
+
+
+def mean_of(values):
+    values = [v for v in values if v is not None]
+    return float(np.mean(values)) if values else None
+
+
 def summarize(runs, resamples):
     groups = defaultdict(list)
     for run in runs:
@@ -144,6 +155,11 @@ def summarize(runs, resamples):
             if acc else None,
             "balanced_accuracy": float(np.mean(bal)) if bal else None,
             "balanced_accuracy_std": float(np.std(bal, ddof=1)) if len(bal) > 1 else None,
+            "calibrated_recall": mean_of(calibrated(m, "recall") for m in members),
+            "calibrated_false_positive_rate": mean_of(calibrated(m, "false_positive_rate") for m in members),
+            "correct": members[0].get("correct", "none"),
+            "corrected_step_rate": mean_of(m.get("corrected_steps", 0) / max(sum(m["lengths"]), 1) for m in members)
+            if members[0].get("correct", "none") != "none" else None,
         })
     return summary
 
@@ -196,6 +212,20 @@ def markdown(runs, summary, tests):
                      f"{s['std']:.2f} | {s['best_run']:.2f} | {s['worst_run']:.2f} | {s['episode_mean']:.2f} ± "
                      f"{s['episode_std']:.2f} | {s['worst_episode']:.2f} | {s['failed_episodes']}/{s['episodes']} | "
                      f"{s['iqm']:.2f}{ci} | {det} | {pct(s['false_positive_rate'])} |")
+    if any(s["calibrated_recall"] is not None or s["calibrated_false_positive_rate"] is not None for s in summary):
+        lines += ["", "## At the calibrated threshold (1% of clean calibration steps flagged)", "",
+                  "| arm | eval | attack | eps | runs | return | vs clean | recall | steps flagged that were not "
+                  "attacked | repaired steps |", "|---" * 10 + "|"]
+        clean = {s["arm"]: s["mean"] for s in summary if s["attack"] == "none" and s["correct"] == "none"
+                 and s["label"] == "main"}
+        for s in summary:
+            if s["calibrated_recall"] is None and s["calibrated_false_positive_rate"] is None:
+                continue
+            vs = f"{100 * (s['mean'] / clean[s['arm']] - 1):+.1f}%" if s["arm"] in clean else "-"
+            repaired = "-" if s["corrected_step_rate"] is None else f"{pct(s['corrected_step_rate'])} ({s['correct']})"
+            lines.append(f"| {s['arm']} | {s['label']} | {s['attack']} | {s['eps']:g} | {s['runs']} | "
+                         f"{s['mean']:.2f} ± {s['std']:.2f} | {vs} | {pct(s['calibrated_recall'])} | "
+                         f"{pct(s['calibrated_false_positive_rate'])} | {repaired} |")
     if tests:
         lines += ["", "## Welch's t-tests (run means)", "", "| A | B | eval | attack | eps | return: t, p | "
                   "detection: t, p |", "|---|---|---|---|---|---|---|"]

@@ -155,6 +155,11 @@ def test_the_aggregate_of_real_runs_matches_their_eval_files(tiny_sweep, tmp_pat
     assert row["mean"] == pytest.approx(np.mean(fgsm_means)) and row["std"] == pytest.approx(np.std(fgsm_means, ddof=1))
     assert row["detection_accuracy"] is not None and 0.0 <= row["balanced_accuracy"] <= 1.0
     assert row["episodes"] == 4 and row["failed_episodes"] == 4  # 2 runs x 2 episodes, untrained: all fail
+    recalls = [next(r["detection"]["calibrated"]["recall"] for r in json.loads(
+        (Path(j["folder"]) / "eval_quick.json").read_text())["checkpoints"][0]["results"] if r["attack"] == "fgsm")
+        for j in trident]
+    assert row["calibrated_recall"] == pytest.approx(np.mean(recalls)) and row["correct"] == "none"
+    assert "## At the calibrated threshold" in Path(f"{out}.md").read_text()
     assert len(table["runs"]) == 4 * (2 + 2)  # 4 jobs x (quick: fgsm, none; grid: two eps)
     test = next(t for t in table["tests"] if t["label"] == "quick" and t["attack"] == "fgsm")
     ff_means = [r["mean"] for r in table["runs"] if r["arm"].startswith("ff_ablation") and r["label"] == "quick"
