@@ -3,6 +3,7 @@
     python eval.py runs/<run>/trident.pt                       # the paper's Table 1 (FGSM, clean), 200 episodes
     python eval.py a.pt b.pt --attack fgsm pgd mad random gaussian adaptive none --json results/table.json
     python eval.py a.pt --eps 0.05 0.1 0.15 0.2                # one row per eps: return and detection against eps
+    python eval.py a.pt --attack fgsm pgd none --correct project    # act on a repaired observation where flagged
 
 Protocol (paper 5.4, 6.3): deterministic action (the policy mean), LSTM state reset at each episode
 start, eps / p_attack / attack space from the checkpoint's training args unless given. Detection is
@@ -20,7 +21,8 @@ eval drives must have:
     obs_dim, act_dim, obs_var (the normalizer's running variance, (obs_dim,)), normalize(obs_raw) -> obs_norm,
     zero_state(n) -> state, step_lstm(obs_norm, state, episode_start) -> (features, state),
     get_value(features) -> (n,), action_dist(features) -> a torch Distribution whose .mean is the action,
-and, if it has a detector, detect(prev_features, obs_norm) -> (obs_pred, residual, logit).
+and, if it has a detector, detect(prev_features, obs_norm) -> (obs_pred, residual, logit); --correct needs a
+detector that predicts (a `predictor`: TRIDENT's g_phi), whose obs_pred it repairs a flagged step with.
 A feed-forward agent gives a state it ignores. The checkpoint must record algo, env_id and args.
 """
 import importlib
