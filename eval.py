@@ -7,8 +7,8 @@
 
 Protocol (paper 5.4, 6.3): deterministic action (the policy mean), LSTM state reset at each episode
 start, eps / p_attack / attack space from the checkpoint's training args unless given. Detection is
-logged, never used to change actions. Episode k is reset with seed --seed + k and draws its attack mask
-and noise from generators seeded with the same number, and the agent steps each episode alone (a batch
+logged, never used to change actions (unless --correct). Episode k is reset with seed --seed + k and draws its
+attack mask and noise from generators seeded with the same number, and the agent steps each episode alone (a batch
 of one: batched matmuls round differently with the batch size), so an episode's numbers depend on
 nothing but its index: not on --num-envs, nor on which episode ends first. The episode set is always
 indices 0..N-1. The detector's threshold: logit 0 (P = 0.5, the paper's) for accuracy, precision, recall;
