@@ -4,12 +4,18 @@
 #   bash experiments/reproduce.sh all --cluster slurm --workers 40 --slurm-partition cpu
 # Every job trains then evaluates into results/sweeps/paper/<job>/; a rerun skips what is complete, so an
 # interrupted reproduction goes on where it stopped. The tables go to results/tables/ (markdown, JSON, PNG).
+# Beyond the paper (not in `all`): `detector` (trident_mixture.py against the default, docs/detector.md) and
+# `tasks` (Hopper, Walker2d, Ant: one 1M-step TRIDENT run each).
 set -euo pipefail
 cd "$(dirname "$0")/.."
-what=${1:?usage: reproduce.sh table1|ablation|detection|figure3|all [sweep flags]}
+what=${1:?usage: reproduce.sh table1|ablation|detection|figure3|all|detector|tasks [sweep flags]}
 shift
 MAIN="main=--attack fgsm none --episodes 200"                      # eps 0.15, p 0.3: the training attack
 FIG3="fig3=--attack fgsm --episodes 10 --eps $(seq -s ' ' 0.01 0.01 0.20)"
+ATTACKS="fgsm pgd random mad gaussian none"                           # every attack, for the repairs
+BEYOND=("$MAIN" "noise=--attack random gaussian --episodes 200" "strong=--attack pgd mad adaptive --episodes 50"
+        "project=--attack $ATTACKS --episodes 20 --correct project"
+        "predict=--attack $ATTACKS --episodes 20 --correct predict")
 sweep() { python experiments/sweep.py --name paper "$@"; }
 tables() { [[ " ${SWEEP_FLAGS} " == *" --dry-run "* ]] || python experiments/aggregate.py results/sweeps/paper "$@"; }
 SWEEP_FLAGS="$*"
@@ -35,4 +41,21 @@ if [[ $what == figure3 || $what == all ]]; then     # Figure 3: Table 1's models
     sweep --scripts trident_ppo_lstm.py --seeds 4 5 --evals "$MAIN" "$FIG3" "$@"
     tables --only trident_ppo_lstm sb3_baseline --seeds 1 2 3 4 5 --labels fig3 --out results/tables/figure3 \
         --figure3 fig3
+fi
+if [[ $what == detector ]]; then    # beyond: the mixture against the default (Table 1's seeds 1-3); each piece removed
+    sweep --scripts trident_ppo_lstm.py --seeds 1 2 3 --evals "${BEYOND[@]}" "$@"
+    python experiments/sweep.py --name detector --scripts trident_mixture.py --seeds 1 2 3 --evals "${BEYOND[@]}" "$@"
+    for piece in attacks=fgsm eps-range=None noise-prob=0; do
+        python experiments/sweep.py --name detector --scripts trident_mixture.py --grid $piece --seeds 1 \
+            --evals "${BEYOND[@]}" "$@"
+    done
+    [[ " ${SWEEP_FLAGS} " == *" --dry-run "* ]] || python experiments/aggregate.py results/sweeps/paper \
+        results/sweeps/detector --only trident_ppo_lstm trident_mixture --seeds 1 2 3 --labels "${BEYOND[@]%%=*}" \
+        --out results/tables/detector --compare trident_mixture__HalfCheetah-v5__default:trident_ppo_lstm
+fi
+if [[ $what == tasks ]]; then       # beyond: the terminating MuJoCo tasks, one 1M-step run each
+    python experiments/sweep.py --name tasks --scripts trident_ppo_lstm.py --env-ids Hopper-v5 Walker2d-v5 Ant-v5 \
+        --grid total-timesteps=1000000 --seeds 1 --evals "$MAIN" "$@"
+    [[ " ${SWEEP_FLAGS} " == *" --dry-run "* ]] || python experiments/aggregate.py results/sweeps/tasks \
+        --out results/tables/tasks
 fi
