@@ -2,7 +2,7 @@
 # its attack from --attacks (fgsm, pgd, random, mad: eval.py's, batched) and its eps from --eps-range, and clean
 # steps get sensor noise labelled clean (--noise-prob), so the detector learns "does not fit the dynamics", not
 # FGSM's signature. A copy of trident_ppo_lstm.py changed only there: `diff` the two files to see it. With
-# --attacks fgsm --eps-range 0.15 0.15 --noise-prob 0 it trains the paper's algorithm, step for step (tested).
+# --attacks fgsm --eps-range None --noise-prob 0 it trains the paper's algorithm, step for step (tested).
 import contextlib
 import io
 import math
