@@ -205,3 +205,23 @@ def test_the_lstm_cell_the_inner_attack_steps_use_is_the_agents_lstm():
         expected, _ = agent.step_lstm(agent.normalize(obs), state, start)
         torch.testing.assert_close(agent.step_lstm_cell(agent.normalize(obs), state, start), expected, rtol=0,
                                    atol=1e-6)
+
+
+def test_the_detector_table_sets_each_repair_beside_the_same_episodes_unrepaired(trident_checkpoint, tmp_path):
+    sys.path.insert(0, script("experiments"))
+    import detector_table
+
+    job = tmp_path / "job"
+    for label, flags in (("main", ["--attack", "fgsm", "none", "--episodes", "3"]),
+                         ("project", ["--attack", "fgsm", "--episodes", "2", "--correct", "project"])):
+        subprocess.run([sys.executable, script("eval.py"), trident_checkpoint, *flags, "--calibration-episodes", "1",
+                        "--json", str(job / f"eval_{label}.json"), "--no-progress"], check=True, capture_output=True,
+                       timeout=300)
+    (model,) = detector_table.main(detector_table.Args(jobs=[str(job)], out=str(tmp_path / "table")))["models"]
+    main = {r["attack"]: r for r in json.loads((job / "eval_main.json").read_text())["checkpoints"][0]["results"]}
+    fgsm, clean = model["rows"]
+    assert (fgsm["attack"], clean["attack"]) == ("fgsm", "none") and fgsm["mean"] == main["fgsm"]["mean"]
+    assert fgsm["recall"] == main["fgsm"]["detection"]["calibrated"]["recall"]
+    assert fgsm["project"]["unrepaired_mean"] == pytest.approx(np.mean(main["fgsm"]["returns"][:2]))
+    assert 0 < fgsm["project"]["repaired_step_rate"] <= 1 and "project" not in clean
+    assert "| job | fgsm | 3 |" in (tmp_path / "table.md").read_text()  # a folder without job.json: its name
