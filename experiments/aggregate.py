@@ -312,7 +312,7 @@ def plot_curves(runs, path, bin_steps=20_000):
         ax.plot(x, y.mean(0), label=f"{arm.split('__')[0]} ({len(curves)} seeds)")
         ax.fill_between(x, y.mean(0) - y.std(0), y.mean(0) + y.std(0), alpha=0.25)
     ax.set_xlabel("environment steps")
-    ax.set_ylabel("training episode return (under the training attack)")
+    ax.set_ylabel("training episode return (each arm in its own training setting)")
     ax.set_title("Training curves: mean ± std over seeds")
     ax.legend(fontsize=8)
     fig.tight_layout()
