@@ -51,7 +51,9 @@ def table(folder):
         r = plain[attack]
         cal = r["detection"]["calibrated"] if r["detection"] else None
         row = {"attack": attack, "episodes": r["episodes"], "mean": r["mean"], "std": r["std"],
-               "recall": cal and cal["recall"], "flagged_not_attacked": cal and cal["false_positive_rate"]}
+               "recall": cal and cal["recall"], "flagged_not_attacked": cal and cal["false_positive_rate"],
+               "recall_at_logit_0": r["detection"] and r["detection"]["recall"],
+               "flagged_not_attacked_at_logit_0": r["detection"] and r["detection"]["false_positive_rate"]}
         for repair in REPAIRS:
             fixed = next((x for x in rows_of(folder, repair) if x["attack"] == attack), None)
             if fixed:
@@ -68,8 +70,8 @@ def pct(x):
 
 
 def markdown(models):
-    lines = ["| model | attack | episodes | return | recall | flagged, not attacked | project: return (same "
-             "episodes unrepaired), repaired steps | predict: the same |", "|---" * 8 + "|"]
+    lines = ["| model | attack | episodes | return | recall | flagged, not attacked | at P 0.5: recall, flagged | "
+             "project: return (same episodes unrepaired), repaired steps | predict: the same |", "|---" * 9 + "|"]
     for m in models:
         name = m["arm"].split("__")[0] + ("" if m["seed"] is None else f" seed {m['seed']}")
         for r in m["rows"]:
@@ -79,7 +81,8 @@ def markdown(models):
                 cells.append("-" if not x else f"{x['mean']:.0f} ({x['unrepaired_mean']:.0f}), "
                              f"{pct(x['repaired_step_rate'])}")
             lines.append(f"| {name} | {r['attack']} | {r['episodes']} | {r['mean']:.2f} ± {r['std']:.2f} | "
-                         f"{pct(r['recall'])} | {pct(r['flagged_not_attacked'])} | {cells[0]} | {cells[1]} |")
+                         f"{pct(r['recall'])} | {pct(r['flagged_not_attacked'])} | {pct(r['recall_at_logit_0'])}, "
+                         f"{pct(r['flagged_not_attacked_at_logit_0'])} | {cells[0]} | {cells[1]} |")
     return "\n".join(lines) + "\n"
 
 
