@@ -157,6 +157,16 @@ def checkpoint_of(folder):
     return str(found[-1]) if found else None
 
 
+def close_killed_attempts(attempts, folder):
+    """A training attempt killed before it ended never wrote its seconds: count it up to the newest checkpoint it
+    wrote (what came after was lost and is trained again), or 0 if it wrote none."""
+    newest = checkpoint_of(folder)
+    for attempt in attempts:
+        if attempt["seconds"] is None:
+            kept = Path(newest).stat().st_mtime - attempt["started"] if newest else 0.0
+            attempt.update(seconds=max(0.0, kept), killed=True)
+
+
 def complete(job):
     """Trained, and every evaluation the job asks for is written (a sweep rerun with a new --evals label runs
     only that evaluation)."""
@@ -223,14 +233,17 @@ def run_job(job):
                     shutil.rmtree(stale)
             command = [sys.executable, str(ROOT / job["script"]), *job["train"][1:]]
             command += ["--resume", resume_from] if resume_from else []
-            started = time.time()
+            attempts = json.loads((folder / "attempts.json").read_text()) if (folder / "attempts.json").exists() else []
+            close_killed_attempts(attempts, folder)
+            attempts.append({"resumed_from": resume_from and os.path.relpath(resume_from, folder),
+                             "started": time.time(), "seconds": None})  # None until it ends: a kill leaves it open
+            write_json(folder / "attempts.json", attempts)
             rc = run_logged(command, folder, folder / "train.log")
+            attempts[-1]["seconds"] = time.time() - attempts[-1]["started"]
+            attempts[-1].update({"exit_code": rc} if rc != 0 else {})
+            write_json(folder / "attempts.json", attempts)
             if rc != 0:
                 return failure(job, "train", folder / "train.log", f"training exited {rc}")
-            attempts = json.loads((folder / "attempts.json").read_text()) if (folder / "attempts.json").exists() else []
-            attempts.append({"resumed_from": resume_from and os.path.relpath(resume_from, folder),
-                             "seconds": time.time() - started})
-            write_json(folder / "attempts.json", attempts)
             write_json(train_record, {"command": job["train"], "checkpoint": os.path.relpath(checkpoint_of(folder),
                                                                                              folder),
                                       "seconds": sum(a["seconds"] for a in attempts), "attempts": len(attempts),

@@ -89,6 +89,9 @@ def test_an_interrupted_job_resumes_training_from_its_checkpoint_and_runs_only_t
     folder = Path(job["folder"])
     for name in ("job.json", "train.json", "eval_grid.json"):  # as if killed in training, after a checkpoint
         (folder / name).unlink()
+    first = json.loads((folder / "attempts.json").read_text())[0]  # a kill leaves the attempt open: no seconds
+    newest = Path(sweep.checkpoint_of(folder)).stat().st_mtime
+    (folder / "attempts.json").write_text(json.dumps([dict(first, started=newest - 7.0, seconds=None)]))
     quick = (folder / "eval_quick.json").read_text()
     assert sweep.state_of(job) == "started"
     assert sweep.run_job(job)["status"] == "complete"
@@ -96,6 +99,10 @@ def test_an_interrupted_job_resumes_training_from_its_checkpoint_and_runs_only_t
     assert log.count("\n$ ") == 2 and "--resume" in log.split("\n$ ")[-1]
     assert (folder / "eval_quick.json").read_text() == quick  # complete evaluations are kept
     assert json.loads((folder / "train.json").read_text())["attempts"] == 2
+    killed, resumed = json.loads((folder / "attempts.json").read_text())
+    assert killed["killed"] and killed["seconds"] == pytest.approx(7.0)  # counted up to its newest checkpoint
+    total = json.loads((folder / "train.json").read_text())["seconds"]
+    assert total == pytest.approx(7.0 + resumed["seconds"]) and resumed["seconds"] > 0
     assert len(list(folder.glob("runs/*"))) == 1
 
 
