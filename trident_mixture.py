@@ -117,8 +117,9 @@ class Args:
     """focal loss weight alpha on the attacked class (Alg. 1 l.23)"""
 
     # the mixture (each piece off: the paper's algorithm)
-    attacks: Tuple[Literal["fgsm", "pgd", "random", "mad"], ...] = ("fgsm", "pgd", "random", "mad")
-    """each attacked step draws one of these, uniformly (the paper: fgsm only)"""
+    attacks: Tuple[Literal["fgsm", "pgd", "random", "mad", "adaptive"], ...] = ("fgsm", "pgd", "random", "mad")
+    """each attacked step draws one of these, uniformly (the paper: fgsm only; adaptive: eval.py's pgd that keeps
+    the detector's logit under 0)"""
     eps_range: Optional[Tuple[float, float]] = (0.1, 0.2)
     """each attacked step draws its eps uniformly from [low, high] (paper 8.2); none: always --eps"""
     attack_steps: int = 10
@@ -127,6 +128,8 @@ class Args:
     """probability that a clean step gets gaussian sensor noise, labelled clean (0: none, the paper)"""
     noise_std: float = 0.075
     """std of that noise in the units of --eps (eval.py's default eps/2), clipped to the --eps ball"""
+    kappa: float = 1.0
+    """adaptive: weight of the detector penalty, maximise -V - kappa * max(0, logit), as eval.py's"""
 
     # to be filled in runtime
     batch_size: int = 0
@@ -165,6 +168,8 @@ def check_args(args):
     if args.eps_range is not None and not (all(map(math.isfinite, args.eps_range)) and 0 <= args.eps_range[0]
                                            <= args.eps_range[1]):
         fail(f"--eps-range must be two finite numbers 0 <= low <= high, got {args.eps_range}")
+    if not (math.isfinite(args.kappa) and args.kappa >= 0):
+        fail(f"--kappa must be a finite number >= 0, got {args.kappa}")
     if not args.attacks:
         fail("--attacks needs at least one attack")
     if not 0.0 <= args.noise_prob <= 1.0 or not (math.isfinite(args.noise_std) and args.noise_std >= 0):
@@ -336,15 +341,18 @@ def uniform_in_ball(rng, radius):
     return torch.from_numpy(rng.uniform(-1.0, 1.0, tuple(radius.shape))).float().to(radius.device) * radius
 
 
-def perturb(agent, obs_raw, lstm_state, episode_start, radius, kinds, steps, rng):
+def perturb(agent, obs_raw, lstm_state, episode_start, radius, kinds, steps, rng, prev_features=None, kappa=1.0):
     """The attacks for a batch of envs (B, obs_dim), env i attacked by kinds[i]: obs_raw + delta, |delta_i| <= radius_i.
     fgsm: Alg. 1 l.7-8, one signed step on -V; random: uniform in the ball; pgd: `steps` signed steps of radius/steps
     on -V from a random start, projected back on the ball; mad: the same on KL(pi(clean) || pi(attacked)). pgd and
-    mad share each step's backward (an env's gradient is its own objective's: envs are independent). The gradient
-    goes through the normalization and the LSTM from each env's own state, which is not advanced."""
+    mad share each step's backward (an env's gradient is its own objective's: envs are independent); adaptive: pgd
+    minus kappa * max(0, detector logit given prev_features, Phi_{t-1}), keeping the lowest-V iterate the detector
+    does not flag (eval.py's; pgd at an episode's first step). The gradient goes through the normalization and the
+    LSTM from each env's own state, which is not advanced."""
     obs_seen = obs_raw.clone()
     for name in ("random", "fgsm", "iterative"):
-        idx = torch.tensor([kind == name or (name == "iterative" and kind in ("pgd", "mad")) for kind in kinds],
+        idx = torch.tensor([kind == name or (name == "iterative" and kind in ("pgd", "mad", "adaptive"))
+                            for kind in kinds],
                            device=obs_raw.device).nonzero().squeeze(1)
         if len(idx) == 0:
             continue
@@ -361,31 +369,54 @@ def perturb(agent, obs_raw, lstm_state, episode_start, radius, kinds, steps, rng
                 obs_seen[idx] = obs + r * grad.sign()  # l.7's division by sqrt(Var[s]) changes no sign
                 continue
             is_mad = torch.tensor([kinds[i] == "mad" for i in idx.tolist()], device=obs_raw.device)
+            watch = torch.tensor([kinds[i] == "adaptive" for i in idx.tolist()], device=obs_raw.device) & (start == 0)
+            prev = prev_features[idx] if prev_features is not None and watch.any() else None
             clean_dist = agent.action_dist(agent.step_lstm_cell(agent.normalize(obs), state, start))
             delta = uniform_in_ball(rng, r)  # random start in the ball
-            for _ in range(steps):
+            best, best_value = delta, torch.full_like(start, math.inf)  # adaptive: the quiet iterate with lowest V
+
+            def keep_if_better(delta, values, logits):
+                quiet_and_lower = watch & (logits <= 0.0) & (values < best_value)
+                return torch.where(quiet_and_lower[:, None], delta, best), torch.where(quiet_and_lower, values,
+                                                                                      best_value)
+
+            for k in range(steps):
                 x = (obs + delta).requires_grad_(True)
                 features = agent.step_lstm_cell(agent.normalize(x), state, start)
+                values = agent.get_value(features)
                 kl = torch.distributions.kl_divergence(clean_dist, agent.action_dist(features)).sum(-1)
-                objective = torch.where(is_mad, kl, -agent.get_value(features))  # mad: move the actions; pgd: lower V
+                objective = torch.where(is_mad, kl, -values)  # mad: move the actions; pgd and adaptive: lower V
+                if prev is not None:
+                    logits = agent.detect(prev, agent.normalize(x))[2]
+                    objective = objective - kappa * torch.where(watch, torch.relu(logits), 0.0)
+                    if k > 0:  # delta is the iterate of step k
+                        best, best_value = keep_if_better(delta.detach(), values.detach(), logits.detach())
                 (grad,) = torch.autograd.grad(objective.sum(), x)
                 delta = torch.max(torch.min(delta + r / steps * grad.sign(), r), -r)  # project back on the ball
+            if prev is not None:  # the last iterate, then the best quiet one where there is one
+                with torch.no_grad():
+                    x = obs + delta
+                    values = agent.get_value(agent.step_lstm_cell(agent.normalize(x), state, start))
+                    best, best_value = keep_if_better(delta, values, agent.detect(prev, agent.normalize(x))[2])
+                delta = torch.where(torch.isfinite(best_value)[:, None], best, delta)
             obs_seen[idx] = obs + delta
     return obs_seen
 
 
 @torch.no_grad()
 def rollout_step(agent, obs_raw, lstm_state, episode_start, attack_mask, attack_kind, attack_eps, noise_mask, args,
-                 rng):
+                 rng, prev_features):
     """Alg. 1 l.5-10 for every env at once, under the mixture. attack_mask (B,) bool; attack_kind (B,) indices
-    into args.attacks; attack_eps (B,); noise_mask (B,) bool: sensor noise on the steps not attacked. Returns what
+    into args.attacks; attack_eps (B,); noise_mask (B,) bool: sensor noise on the steps not attacked;
+    prev_features (B, d_h): Phi_{t-1}, for the adaptive attack's detector. Returns what
     the rollout stores: the normalized observation the agent saw, the normalized clean one (the predictor's
     target), Phi_t, the new state, a_t and y_t."""
     agent.update_obs_rms(obs_raw)  # statistics of clean observations only
     unit = torch.sqrt(agent.obs_var + 1e-8) if args.attack_space == "normalized" else torch.ones_like(agent.obs_var)
     kinds = [args.attacks[k] if attacked else "none" for k, attacked in zip(attack_kind, attack_mask.tolist())]
     radius = attack_eps[:, None] * unit  # (B, obs_dim), raw units
-    obs_seen = perturb(agent, obs_raw, lstm_state, episode_start, radius, kinds, args.attack_steps, rng)  # l.6-9
+    obs_seen = perturb(agent, obs_raw, lstm_state, episode_start, radius, kinds, args.attack_steps, rng,
+                       prev_features, args.kappa)  # l.6-9
     obs_norm, clean_norm = agent.normalize(obs_seen), agent.normalize(obs_raw)
     attacked = (obs_norm != clean_norm).any(1)  # y_t = 1 where the agent saw a perturbation, not where one was tried
     noisy = (noise_mask & ~attack_mask).nonzero().squeeze(1)
@@ -615,7 +646,7 @@ if __name__ == "__main__":
             # l.7-10: the attacks where attacked, the LSTM step on what the agent sees, a_t; into the storage (l.12)
             obs[step], clean_obs[step], rollout_features[step], lstm_state, actions[step], attack_labels[step] = \
                 rollout_step(agent, next_obs, lstm_state, next_start, attack_mask, attack_kind, attack_eps,
-                             noise_mask, args, attack_rng)
+                             noise_mask, args, attack_rng, rollout_features[step - 1] if step else first_prev_features)
             starts[step] = next_start
 
             # TRY NOT TO MODIFY: execute the game and log data (l.11)

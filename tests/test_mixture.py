@@ -31,14 +31,14 @@ def value(agent, obs, state, start):
         return agent.get_value(agent.step_lstm(agent.normalize(obs), state, start)[0])
 
 
-@pytest.mark.parametrize("kind", ["fgsm", "pgd", "random", "mad"])
+@pytest.mark.parametrize("kind", ["fgsm", "pgd", "random", "mad", "adaptive"])
 def test_every_training_attack_stays_in_its_own_eps_ball(kind):
     agent, obs, state, start = live_agent()
     radius = torch.linspace(0.05, 0.2, NUM_ENVS)[:, None] * torch.rand(1, OBS_DIM).add(0.5)  # per env and dim
     attacked = mixture.perturb(agent, obs, state, start, radius, [kind] * NUM_ENVS, 10, np.random.default_rng(0))
     delta = (attacked - obs).abs()
     assert torch.all(delta <= radius + 1e-6) and torch.all(delta.amax(1) > 0)
-    if kind in ("fgsm", "pgd"):  # both climb down the value
+    if kind in ("fgsm", "pgd", "adaptive"):  # they climb down the value (adaptive without Phi_{t-1}: pgd)
         assert torch.all(value(agent, attacked, state, start) < value(agent, obs, state, start))
 
 
@@ -60,6 +60,33 @@ def test_a_mixed_batch_attacks_each_env_as_it_would_alone():
             alone = mixture.perturb(agent, one(obs), (state[0][:, i : i + 1], state[1][:, i : i + 1]), one(start),
                                     one(radius), [kind], 10, alone_rng)
             torch.testing.assert_close(alone, one(mixed), rtol=0, atol=1e-5)
+
+
+def test_the_adaptive_training_attack_is_eval_pys_adaptive_attack_env_by_env():
+    """Batched with pgd in the shared backward, each env gets what eval.py's adaptive attack gives it alone from the
+    same random start: pgd on V minus the detector penalty, the lowest-V iterate the detector does not flag."""
+    agent, obs, state, _ = live_agent()
+    start = torch.tensor([0.0, 0, 0, 1, 0, 0, 0, 0])  # env 3 is at an episode's first step: no Phi_{t-1}, pgd
+    prev_features = torch.randn(NUM_ENVS, 32) * 2
+    radius = torch.full((NUM_ENVS, OBS_DIM), 0.3)
+    kinds = ["adaptive"] * 6 + ["pgd", "none"]
+    draws = [torch.rand((1, OBS_DIM), generator=torch.Generator().manual_seed(100 + i)) * 2 - 1 for i in range(7)]
+    mixed = mixture.perturb(agent, obs, state, start, radius, kinds, 10, FixedStart(torch.cat(draws).double().numpy()),
+                            prev_features, kappa=1.0)
+    kept_a_quiet_iterate = 0
+    for i in range(7):
+        one = lambda t: t[i : i + 1]  # noqa: E731
+        alone = eval_py.attack_observation(kinds[i], agent, one(obs), (state[0][:, i : i + 1], state[1][:, i : i + 1]),
+                                           one(start), one(radius), steps=10,
+                                           generator=torch.Generator().manual_seed(100 + i),
+                                           prev_features=one(prev_features) if kinds[i] == "adaptive" and not start[i]
+                                           else None, threshold=0.0, kappa=1.0)
+        torch.testing.assert_close(one(mixed), alone, rtol=0, atol=1e-5)
+        if kinds[i] == "adaptive" and not start[i]:
+            with torch.no_grad():
+                kept_a_quiet_iterate += int(agent.detect(one(prev_features), agent.normalize(alone))[2] <= 0)
+    assert kept_a_quiet_iterate > 0  # the detector's side of the attack was exercised
+    assert torch.equal(mixed[7], obs[7]) and torch.all((mixed - obs).abs() <= radius + 1e-6)
 
 
 class FixedStart:
@@ -93,7 +120,8 @@ def test_sensor_noise_changes_what_the_agent_sees_but_is_labelled_clean():
     attack_eps = torch.full((NUM_ENVS,), 0.1)
     noise_mask = torch.ones(NUM_ENVS, dtype=torch.bool)  # drawn everywhere, applied where not attacked
     obs_norm, clean_norm, *_, labels = mixture.rollout_step(agent, obs, state, start, attack_mask, kinds, attack_eps,
-                                                            noise_mask, args, np.random.default_rng(0))
+                                                            noise_mask, args, np.random.default_rng(0),
+                                                            torch.zeros(NUM_ENVS, 32))
     assert torch.equal(labels, attack_mask)
     seen_raw = obs_norm * torch.sqrt(agent.obs_var + 1e-8) + agent.obs_mean  # back to raw (no clipping at these obs)
     delta = (seen_raw - obs).abs()
@@ -118,12 +146,14 @@ def test_with_every_piece_removed_it_trains_the_papers_algorithm_step_for_step(t
 
 
 def test_the_mixture_trains_on_other_draws_than_the_paper(tmp_path):
-    result = subprocess.run([sys.executable, script("trident_mixture.py"), *TINY, "--noise-prob", "0.5"],
-                            cwd=tmp_path, capture_output=True, text=True, timeout=300)
+    every_attack = ["fgsm", "pgd", "random", "mad", "adaptive"]
+    result = subprocess.run([sys.executable, script("trident_mixture.py"), *TINY, "--noise-prob", "0.5", "--attacks",
+                             *every_attack], cwd=tmp_path, capture_output=True, text=True, timeout=300)
     assert result.returncode == 0, result.stderr
     (path,) = glob.glob(str(tmp_path / "runs" / "*" / "trident.pt"))
     args = torch.load(path, weights_only=True)["args"]
-    assert args["attacks"] == ("fgsm", "pgd", "random", "mad") and args["eps_range"] == (0.1, 0.2)
+    assert args["attacks"] == tuple(every_attack) and args["eps_range"] == (0.1, 0.2)
+    assert mixture.Args().attacks == ("fgsm", "pgd", "random", "mad")  # the default: the pilot's mixture
 
 
 @pytest.mark.parametrize("flags, message", [
@@ -134,6 +164,7 @@ def test_the_mixture_trains_on_other_draws_than_the_paper(tmp_path):
     (["--noise-std", "nan"], "--noise-std a finite number >= 0"),
     (["--attack-steps", "0"], "--attack-steps must be >= 1"),
     (["--attacks", "fgsm", "cw"], "--attacks"),
+    (["--kappa", "-1"], "--kappa must be a finite number >= 0"),
 ])
 def test_bad_mixture_flags_are_refused_in_one_line(flags, message, tmp_path):
     result = subprocess.run([sys.executable, script("trident_mixture.py"), *flags], cwd=tmp_path, capture_output=True,
