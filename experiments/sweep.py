@@ -44,7 +44,8 @@ class Args:
     seeds: List[int] = field(default_factory=lambda: [1])
     """training seeds (each script's --seed)"""
     grid: List[str] = field(default_factory=list)
-    """flag values, FLAG=V1,V2,...: every combination is an arm (e.g. update-epochs=5,10 total-timesteps=2000000)"""
+    """flag values, FLAG=V1,V2,...: every combination is an arm (e.g. update-epochs=5,10 total-timesteps=2000000;
+    a value a+b gives a flag several values: attacks=fgsm+pgd is --attacks fgsm pgd)"""
     evals: List[str] = field(default_factory=lambda: ["default=--attack fgsm none"])
     """evaluations of each checkpoint, LABEL=EVAL.PY FLAGS, each written to eval_<LABEL>.json"""
     results: str = "results/sweeps"
@@ -133,8 +134,8 @@ def expand(args):
             train = [script, "--env-id", env_id, "--seed", str(seed), "--threads", str(args.threads),
                      *QUIET.get(Path(script).name, [])]
             for flag, value in flags.items():
-                train += [f"--{flag}", value] if value not in ("True", "False") else \
-                    [f"--{flag}" if value == "True" else f"--no-{flag}"]
+                train += [f"--{flag}", *value.split("+")] if value not in ("True", "False") else \
+                    [f"--{flag}" if value == "True" else f"--no-{flag}"]  # a+b: a flag taking several values
             jobs.append({
                 "name": name, "arm": f"{Path(script).stem}__{env_id}__{slug(flags)}", "script": script,
                 "env_id": env_id, "seed": seed, "flags": flags, "folder": str(Path(args.results).resolve() / args.name

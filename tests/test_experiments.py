@@ -47,6 +47,8 @@ def test_the_grid_expands_to_every_combination_seed_by_seed():
     assert todo[0]["train"][-4:] == ["--update-epochs", "5", "--gamma", "0.99"]
     assert todo[0]["name"] == "trident_ppo_lstm__HalfCheetah-v5__update-epochs=5_gamma=0.99__seed3"
     assert len({j["name"] for j in todo}) == len(todo)
+    (several,) = jobs("/tmp/unused", "g", ["trident_mixture.py"], ["attacks=fgsm+adaptive"], seeds=(1,))
+    assert several["train"][-3:] == ["--attacks", "fgsm", "adaptive"] and "attacks=fgsm+adaptive" in several["name"]
 
 
 @pytest.mark.parametrize("argv, message", [
