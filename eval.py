@@ -147,6 +147,32 @@ def _features(agent, obs_raw, state, start):
     return agent.step_lstm(agent.normalize(obs_raw), state, start)[0]
 
 
+def _cell_features(agent, obs_raw, state, start):
+    """Phi_t of step_lstm written out as the LSTM cell's equations on the agent's own nn.LSTM weights, for the
+    inner steps of pgd, mad and adaptive: its one-step backward is a few matmuls, several times cheaper than
+    nn.LSTM's. None for an agent without a one-layer nn.LSTM (feed-forward, SB3)."""
+    lstm = getattr(agent, "lstm", None)
+    if not isinstance(lstm, torch.nn.LSTM) or lstm.num_layers != 1 or lstm.proj_size or lstm.bidirectional or \
+            not lstm.bias or lstm.batch_first:
+        return None
+    keep = (1.0 - start).view(-1, 1)
+    h, c = state[0][0] * keep, state[1][0] * keep
+    gates = torch.nn.functional.linear(agent.normalize(obs_raw), lstm.weight_ih_l0, lstm.bias_ih_l0) + \
+        torch.nn.functional.linear(h, lstm.weight_hh_l0, lstm.bias_hh_l0)
+    i, f, g, o = gates.chunk(4, dim=1)  # PyTorch's gate order
+    return torch.sigmoid(o) * torch.tanh(torch.sigmoid(f) * c + torch.sigmoid(i) * torch.tanh(g))
+
+
+def _inner_step_features(agent, obs_raw, state, start, clean_features):
+    """The features function of an iterative attack: the cell equations where they give what the agent's own
+    step_lstm gives on this very step (checked on the clean observation, so an edited Agent is never attacked
+    through equations it no longer has), else step_lstm itself."""
+    cell = _cell_features(agent, obs_raw, state, start)
+    if cell is not None and cell.shape == clean_features.shape and torch.allclose(cell, clean_features, atol=1e-5):
+        return _cell_features
+    return _features
+
+
 def _grad(objective, obs):
     return torch.autograd.grad(objective.sum(), obs)[0]
 
@@ -170,14 +196,16 @@ def attack_observation(kind, agent, obs_raw, state, start, radius, steps=10, noi
     if kind not in ("pgd", "mad", "adaptive"):
         raise ValueError(f"unknown attack {kind!r}")
     with torch.no_grad():
-        clean_dist = agent.action_dist(_features(agent, obs_raw, state, start))
+        clean_features = _features(agent, obs_raw, state, start)
+        clean_dist = agent.action_dist(clean_features)
+        features_of = _inner_step_features(agent, obs_raw, state, start, clean_features)
     delta = (torch.rand(obs_raw.shape, generator=generator) * 2 - 1) * radius  # random start in the ball
     watch_detector = kind == "adaptive" and prev_features is not None and hasattr(agent, "detect")
     best, best_value = None, math.inf
     for _ in range(steps):
         with torch.enable_grad():
             x = (obs_raw + delta).requires_grad_(True)
-            features = _features(agent, x, state, start)
+            features = features_of(agent, x, state, start)
             if kind == "mad":  # push the action distribution away from the clean one
                 objective = torch.distributions.kl_divergence(clean_dist, agent.action_dist(features)).sum(-1)
             else:  # lower V; adaptive: only while the detector's logit stays under its threshold
@@ -190,7 +218,7 @@ def attack_observation(kind, agent, obs_raw, state, start, radius, steps=10, noi
         if watch_detector:  # keep the iterate with the lowest V among those the detector does not flag
             with torch.no_grad():
                 x = obs_raw + delta
-                value = agent.get_value(_features(agent, x, state, start)).item()
+                value = agent.get_value(features_of(agent, x, state, start)).item()
                 quiet = agent.detect(prev_features, agent.normalize(x))[2].item() <= threshold
             if quiet and value < best_value:
                 best, best_value = delta, value

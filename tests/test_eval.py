@@ -177,6 +177,46 @@ def test_fgsm_and_pgd_lower_the_value_and_mad_raises_the_kl(agent):
         assert torch.all(policy_kl(agent, obs, mad, state, start) > policy_kl(agent, obs, rand, state, start))
 
 
+@pytest.mark.parametrize("module", ["trident_ppo_lstm", "nodetect_ablation", "trident_mixture"])
+def test_the_iterative_attacks_inner_steps_are_the_agents_own_lstm_step(module):
+    """pgd, mad and adaptive run their 10 inner steps through the cell's equations: the same features as the
+    agent's step_lstm (an episode start included), and so the same attack as through nn.LSTM."""
+    import importlib
+    agent = importlib.import_module(module).Agent(OBS_DIM, ACT_DIM, hidden=32)
+    agent.update_obs_rms(torch.randn(500, OBS_DIM) * 3 + 1)
+    obs, state, _ = inputs()
+    start = torch.tensor([0.0, 1.0] * (B // 2))
+    with torch.no_grad():
+        own = eval_py._features(agent, obs, state, start)
+    torch.testing.assert_close(eval_py._cell_features(agent, obs, state, start), own, rtol=0, atol=1e-6)
+    assert eval_py._inner_step_features(agent, obs, state, start, own) is eval_py._cell_features
+    radius = torch.full((OBS_DIM,), EPS)
+    for row in range(B):
+        o, st, sa = one_row((obs, state, start), row)
+        for kind in ("pgd", "mad"):
+            cell = attack_observation(kind, agent, o, st, sa, radius, generator=torch.Generator().manual_seed(row))
+            eval_py._cell_features, keep = (lambda *a: None), eval_py._cell_features  # force nn.LSTM's step
+            try:
+                plain = attack_observation(kind, agent, o, st, sa, radius, generator=torch.Generator().manual_seed(row))
+            finally:
+                eval_py._cell_features = keep
+            torch.testing.assert_close(cell, plain, rtol=0, atol=1e-5)
+
+
+def test_an_agent_whose_step_is_not_its_lstm_cell_is_attacked_through_its_own_step(agent):
+    """A copied script that changes step_lstm (here: the LSTM's input scaled) must not be attacked through
+    equations it no longer has; a feed-forward agent has no cell at all."""
+    import ff_ablation
+    obs, state, start = inputs()
+    own = agent.step_lstm
+    agent.step_lstm = lambda obs_norm, lstm_state, episode_start: own(2 * obs_norm, lstm_state, episode_start)
+    with torch.no_grad():
+        edited = eval_py._features(agent, obs, state, start)
+    assert eval_py._inner_step_features(agent, obs, state, start, edited) is eval_py._features
+    ff = ff_ablation.Agent(OBS_DIM, ACT_DIM, hidden=32)
+    assert eval_py._cell_features(ff, obs, ff.zero_state(B), start) is None
+
+
 # ---- the CLI on a tiny real checkpoint ----
 
 def run_eval(args, cwd):
