@@ -158,10 +158,9 @@ def checkpoint_of(folder):
     return str(found[-1]) if found else None
 
 
-def close_killed_attempts(attempts, folder):
-    """A training attempt killed before it ended never wrote its seconds: count it up to the newest checkpoint it
-    wrote (what came after was lost and is trained again), or 0 if it wrote none."""
-    newest = checkpoint_of(folder)
+def close_killed_attempts(attempts, newest):
+    """A training attempt killed before it ended never wrote its seconds: count it up to the newest checkpoint
+    (what came after was lost and is trained again), or 0 if it wrote none."""
     for attempt in attempts:
         if attempt["seconds"] is None:
             kept = Path(newest).stat().st_mtime - attempt["started"] if newest else 0.0
@@ -235,7 +234,7 @@ def run_job(job):
             command = [sys.executable, str(ROOT / job["script"]), *job["train"][1:]]
             command += ["--resume", resume_from] if resume_from else []
             attempts = json.loads((folder / "attempts.json").read_text()) if (folder / "attempts.json").exists() else []
-            close_killed_attempts(attempts, folder)
+            close_killed_attempts(attempts, resume_from)
             attempts.append({"resumed_from": resume_from and os.path.relpath(resume_from, folder),
                              "started": time.time(), "seconds": None})  # None until it ends: a kill leaves it open
             write_json(folder / "attempts.json", attempts)
