@@ -382,12 +382,13 @@ def perturb(agent, obs_raw, lstm_state, episode_start, radius, kinds, steps, rng
 
             for k in range(steps):
                 x = (obs + delta).requires_grad_(True)
-                features = agent.step_lstm_cell(agent.normalize(x), state, start)
+                x_norm = agent.normalize(x)
+                features = agent.step_lstm_cell(x_norm, state, start)
                 values = agent.get_value(features)
                 kl = torch.distributions.kl_divergence(clean_dist, agent.action_dist(features)).sum(-1)
                 objective = torch.where(is_mad, kl, -values)  # mad: move the actions; pgd and adaptive: lower V
                 if prev is not None:
-                    logits = agent.detect(prev, agent.normalize(x))[2]
+                    logits = agent.detect(prev, x_norm)[2]
                     objective = objective - kappa * torch.where(watch, torch.relu(logits), 0.0)
                     if k > 0:  # delta is the iterate of step k
                         best, best_value = keep_if_better(delta.detach(), values.detach(), logits.detach())
@@ -395,9 +396,9 @@ def perturb(agent, obs_raw, lstm_state, episode_start, radius, kinds, steps, rng
                 delta = torch.max(torch.min(delta + r / steps * grad.sign(), r), -r)  # project back on the ball
             if prev is not None:  # the last iterate, then the best quiet one where there is one
                 with torch.no_grad():
-                    x = obs + delta
-                    values = agent.get_value(agent.step_lstm_cell(agent.normalize(x), state, start))
-                    best, best_value = keep_if_better(delta, values, agent.detect(prev, agent.normalize(x))[2])
+                    x_norm = agent.normalize(obs + delta)
+                    values = agent.get_value(agent.step_lstm_cell(x_norm, state, start))
+                    best, best_value = keep_if_better(delta, values, agent.detect(prev, x_norm)[2])
                 delta = torch.where(torch.isfinite(best_value)[:, None], best, delta)
             obs_seen[idx] = obs + delta
     return obs_seen

@@ -42,7 +42,7 @@ if [[ $what == figure3 || $what == all ]]; then     # Figure 3: Table 1's models
     tables --only trident_ppo_lstm sb3_baseline --seeds 1 2 3 4 5 --labels fig3 --out results/tables/figure3 \
         --figure3 fig3
 fi
-if [[ $what == detector ]]; then    # beyond: the mixture against the default (Table 1's seeds 1-3); each piece removed, adaptive added
+if [[ $what == detector ]]; then    # beyond: the mixture against the default (Table 1's seeds 1-3); pieces off, on
     sweep --scripts trident_ppo_lstm.py --seeds 1 2 3 --evals "${BEYOND[@]}" "$@"
     python experiments/sweep.py --name detector --scripts trident_mixture.py --seeds 1 2 3 --evals "${BEYOND[@]}" "$@"
     for piece in attacks=fgsm eps-range=None noise-prob=0 attacks=fgsm+pgd+random+mad+adaptive; do  # 1 removed/added
