@@ -92,8 +92,8 @@ def parse_grid(entries):
     for entry in entries:
         name, sep, listed = entry.partition("=")
         name = name.strip().lstrip("-")
-        if not sep or not name or not listed or any(not v for v in listed.split(",")):
-            fail(f"--grid entry {entry!r} is not FLAG=V1,V2,...")
+        if not sep or not name or not listed or any(not part for v in listed.split(",") for part in v.split("+")):
+            fail(f"--grid entry {entry!r} is not FLAG=V1,V2,... (a value a+b: no empty part)")
         if name in names:
             fail(f"--grid names {name!r} twice")
         names.append(name)

@@ -53,6 +53,7 @@ def test_the_grid_expands_to_every_combination_seed_by_seed():
 
 @pytest.mark.parametrize("argv, message", [
     (["--grid", "update-epochs"], "is not FLAG=V1,V2"),
+    (["--grid", "attacks=fgsm+"], "is not FLAG=V1,V2"),
     (["--grid", "a=1", "a=2"], "names 'a' twice"),
     (["--evals", "bad label=--episodes 2"], "is not LABEL=EVAL.PY FLAGS"),
     (["--scripts", "nope.py"], "no script 'nope.py'"),
