@@ -36,7 +36,8 @@ def run_random(steps, threads, bare=False):
     import numpy as np
 
     if bare:
-        envs = gym.vector.SyncVectorEnv([lambda: gym.make(ENV_ID) for _ in range(NUM_ENVS)], autoreset_mode=gym.vector.AutoresetMode.SAME_STEP)
+        envs = gym.vector.SyncVectorEnv([lambda: gym.make(ENV_ID) for _ in range(NUM_ENVS)],
+                                        autoreset_mode=gym.vector.AutoresetMode.SAME_STEP)
     else:
         sys.path.insert(0, ROOT)
         from trident_ppo_lstm import make_envs
@@ -160,16 +161,20 @@ def main():
     samples = {name: [] for name in args.only}
     for round_ in range(args.repeats):
         for name in args.only:
-            command = [sys.executable, __file__, "--child", name, "--steps", str(args.steps), "--threads", str(args.threads)]
-            proc = subprocess.run(command + (["--main", args.main] if args.main else []), capture_output=True, text=True)
+            command = [sys.executable, __file__, "--child", name, "--steps", str(args.steps),
+                       "--threads", str(args.threads)] + (["--main", args.main] if args.main else [])
+            proc = subprocess.run(command, capture_output=True, text=True)
             if proc.returncode != 0:
-                sys.exit(f"bench.py: {name} failed: {proc.stderr.strip().splitlines()[-1] if proc.stderr.strip() else proc.returncode}")
+                why = proc.stderr.strip().splitlines()[-1] if proc.stderr.strip() else proc.returncode
+                sys.exit(f"bench.py: {name} failed: {why}")
             samples[name].append(json.loads(proc.stdout.strip().splitlines()[-1]))
-            print(f"round {round_ + 1}/{args.repeats} {LABELS[name]:58s} {samples[name][-1]['sps']:8.0f} SPS", flush=True)
+            sps = samples[name][-1]["sps"]
+            print(f"round {round_ + 1}/{args.repeats} {LABELS[name]:58s} {sps:8.0f} SPS", flush=True)
     results = {}
     for name, runs in samples.items():  # the median run of each entry, with every sample's SPS beside it
         median = sorted(runs, key=lambda r: r["sps"])[(len(runs) - 1) // 2]
-        results[name] = {**median, "sps": statistics.median(r["sps"] for r in runs), "sps_samples": [r["sps"] for r in runs]}
+        sps_samples = [r["sps"] for r in runs]
+        results[name] = {**median, "sps": statistics.median(sps_samples), "sps_samples": sps_samples}
     print()
     for name, r in results.items():
         print(f"{LABELS[name]:58s} {r['sps']:8.0f} SPS (median of {', '.join(f'{x:.0f}' for x in r['sps_samples'])})")
@@ -184,7 +189,8 @@ def main():
                 print(f"{trident} / {peer}: {r['sps'] / results[peer]['sps']:.2f}x")
         for floor in ("random", "random_bare"):
             if floor in results:
-                print(f"{trident} rollout SPS {r['rollout_sps']:.0f} = {r['rollout_sps'] / results[floor]['sps']:.2f} x {LABELS[floor]}")
+                ratio = r["rollout_sps"] / results[floor]["sps"]
+                print(f"{trident} rollout SPS {r['rollout_sps']:.0f} = {ratio:.2f} x {LABELS[floor]}")
         total = sum(r["phase_seconds"].values())
         print(f"{trident} time: " + ", ".join(f"{k} {100 * v / total:.0f}%" for k, v in r["phase_seconds"].items()))
     for a, b in (("trident_default", "trident_readable"), ("trident_default", "trident_main"),
@@ -196,8 +202,8 @@ def main():
     if args.json:
         os.makedirs(os.path.dirname(os.path.abspath(args.json)), exist_ok=True)
         with open(args.json, "w") as f:
-            json.dump({"steps": args.steps, "threads": args.threads, "repeats": args.repeats, "cpu_count": os.cpu_count(),
-                       "main": args.main, "results": results}, f, indent=1)
+            json.dump({"steps": args.steps, "threads": args.threads, "repeats": args.repeats,
+                       "cpu_count": os.cpu_count(), "main": args.main, "results": results}, f, indent=1)
 
 
 if __name__ == "__main__":

@@ -43,7 +43,8 @@ def main():
     obs, state = torch.randn(NUM_ENVS, OBS_DIM) * 3, agent.zero_state(NUM_ENVS)
     start, mask = torch.zeros(NUM_ENVS), torch.tensor([1, 0, 0, 1, 0, 1, 0, 0], dtype=torch.bool)
     results = {"threads": args.threads}
-    results["rollout_step_readable_us"] = per_call_us(lambda: rollout_step(agent, obs, state, start, mask, 0.15, "raw"), 2000)
+    results["rollout_step_readable_us"] = per_call_us(
+        lambda: rollout_step(agent, obs, state, start, mask, 0.15, "raw"), 2000)
     c_step = accel.RolloutStep(accel.load_library(), agent, NUM_ENVS, 0.15, "raw")
     results["rollout_step_c_us"] = per_call_us(lambda: c_step(agent, obs, state, start, mask, 0.15, "raw"), 2000)
 
@@ -53,7 +54,8 @@ def main():
     init = agent.zero_state(B)
     for name, unroll in (("readable", Agent.unroll), ("fused", accel.fused_unroll)):
         def minibatch():
-            features, logprob, entropy, value = evaluate_sequences(agent, unroll, seq_obs, seq_starts, seq_actions, init)
+            sequences = (seq_obs, seq_starts, seq_actions, init)
+            features, logprob, entropy, value = evaluate_sequences(agent, unroll, *sequences)
             agent.zero_grad()
             (logprob.mean() + value.pow(2).mean() + entropy.mean()).backward()
 

@@ -54,12 +54,15 @@ def main():
         obs, start = torch.as_tensor(obs_np, dtype=torch.float32), torch.as_tensor(term | trunc, dtype=torch.float32)
     seen, actions, starts = torch.stack(seen), torch.stack(actions), torch.stack(starts)  # (steps, num_envs, ...)
 
-    report = {"checkpoint": args.checkpoint, "global_step": checkpoint["global_step"], "steps": args.steps, "seq_len": {}}
+    report = {"checkpoint": args.checkpoint, "global_step": checkpoint["global_step"], "steps": args.steps,
+              "seq_len": {}}
     print(f"{args.checkpoint} (trained {checkpoint['global_step']} steps): mean z^2 of the sampled actions")
     for L in [*args.seq_lens, args.steps]:
         def seq(x):  # (steps, num_envs, ...) -> (L, num_sequences, ...)
             return x.reshape(args.steps // L, L, num_envs, *x.shape[2:]).transpose(0, 1).reshape(L, -1, *x.shape[2:])
-        stored = (torch.cat([states[k * L][0] for k in range(args.steps // L)], 1), torch.cat([states[k * L][1] for k in range(args.steps // L)], 1))
+        chunk_starts = [k * L for k in range(args.steps // L)]
+        # (h, c) at each chunk's start
+        stored = tuple(torch.cat([states[s][i] for s in chunk_starts], 1) for i in (0, 1))
         row = {}
         with torch.no_grad():
             for init_name, init in (("zero", agent.zero_state(stored[0].shape[1])), ("stored", stored)):

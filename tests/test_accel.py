@@ -53,7 +53,8 @@ def test_c_rollout_step_equals_the_scripts_rollout_step(attack_space, hidden):
     agent = make_agent(hidden)
     for mask in (step_inputs(hidden)[3], torch.zeros(NUM_ENVS, dtype=torch.bool)):
         inputs = (*step_inputs(hidden)[:3], mask)
-        (norm, clean, features, (h, c), action, labels), expected, fast, reference = both_steps(agent, attack_space, inputs)
+        fast_step, expected, fast, reference = both_steps(agent, attack_space, inputs)
+        norm, clean, features, (h, c), action, labels = fast_step
         torch.testing.assert_close(norm - clean, expected[0] - expected[1], rtol=0, atol=1e-5)  # the same perturbation
         assert torch.equal(labels, expected[5]) and torch.equal(labels, mask) and norm[0, 0] == clean[0, 0]
         for got, ref in ((norm, expected[0]), (clean, expected[1]), (features, expected[2]), (h, expected[3][0]),
@@ -177,7 +178,8 @@ def test_attach_uses_both_pieces_on_the_scripts_agent_and_leaves_the_random_stre
 
 
 @pytest.mark.parametrize("edit, message", [
-    (lambda a: setattr(a, "critic", nn.Sequential(nn.Linear(32, 32), nn.ReLU(), nn.Linear(32, 1))), "agent.critic is not"),
+    (lambda a: setattr(a, "critic", nn.Sequential(nn.Linear(32, 32), nn.ReLU(), nn.Linear(32, 1))),
+     "agent.critic is not"),
     (lambda a: setattr(a, "critic", nn.Sequential(nn.Linear(32, 32), nn.Tanh(), nn.Linear(32, 32), nn.Tanh(),
                                                   nn.Linear(32, 1))), "agent.critic is not"),
     (lambda a: setattr(a, "actor_mean", nn.Sequential(nn.Linear(32, ACT_DIM))), "agent.actor_mean is not"),

@@ -57,7 +57,8 @@ def test_tbptt_unroll_resets_the_state_inside_a_sequence():
             features = agent.unroll(obs, starts, init)
             after_boundary = agent.lstm(obs[5:, 1:2])[0]  # episode that starts at step 5, from a zero state
             torch.testing.assert_close(features[5:, 1:2], after_boundary)
-            torch.testing.assert_close(features[:, 0:1], agent.lstm(obs[:, 0:1])[0])  # starts[0] = 1: stored state dropped
+            # starts[0] = 1: the stored state is dropped
+            torch.testing.assert_close(features[:, 0:1], agent.lstm(obs[:, 0:1])[0])
 
 
 def stored_state():
@@ -72,10 +73,12 @@ def test_ratio_is_one_at_the_first_minibatch(init):
     with torch.no_grad():
         features = agent.unroll(obs, starts, init)
         actions = agent.action_dist(features).sample()
-        _, old_logprob, _, old_value = evaluate_sequences(agent, Agent.unroll, obs, starts, actions, init)  # whole batch, as after the rollout
+        # the whole batch, as after the rollout
+        _, old_logprob, _, old_value = evaluate_sequences(agent, Agent.unroll, obs, starts, actions, init)
     for mb in (np.array([4, 0, 2]), np.array([1, 3, 5])):  # minibatches mixing sequences with and without boundaries
         mb_init = (init[0][:, mb], init[1][:, mb])
-        _, new_logprob, _, new_value = evaluate_sequences(agent, Agent.unroll, obs[:, mb], starts[:, mb], actions[:, mb], mb_init)
+        mb_args = (obs[:, mb], starts[:, mb], actions[:, mb], mb_init)
+        _, new_logprob, _, new_value = evaluate_sequences(agent, Agent.unroll, *mb_args)
         ratio = (new_logprob - old_logprob[:, mb]).exp()
         torch.testing.assert_close(ratio, torch.ones_like(ratio), rtol=0, atol=1e-5)
         torch.testing.assert_close(new_value, old_value[:, mb], rtol=1e-5, atol=1e-6)
@@ -121,7 +124,8 @@ def test_stored_state_unroll_reproduces_the_rollout_features():
         rollout = torch.stack(rollout)
         for k in range(2):
             chunk = slice(k * T, (k + 1) * T)
-            torch.testing.assert_close(agent.unroll(obs[chunk], starts[chunk], stored[k]), rollout[chunk], rtol=1e-5, atol=1e-6)
+            unrolled = agent.unroll(obs[chunk], starts[chunk], stored[k])
+            torch.testing.assert_close(unrolled, rollout[chunk], rtol=1e-5, atol=1e-6)
         zero_start = agent.unroll(obs[T:], starts[T:], agent.zero_state(3))
     assert not torch.allclose(zero_start[:, 1:], rollout[T:, 1:], atol=1e-3)
 

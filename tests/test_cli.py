@@ -16,7 +16,8 @@ TINY = ["--num-envs", "2", "--num-steps", "64", "--seq-len", "16", "--num-miniba
 
 
 def run(args, cwd, timeout=300):
-    return subprocess.run([sys.executable, script("trident_ppo_lstm.py"), *args], cwd=cwd, capture_output=True, text=True, timeout=timeout)
+    command = [sys.executable, script("trident_ppo_lstm.py"), *args]
+    return subprocess.run(command, cwd=cwd, capture_output=True, text=True, timeout=timeout)
 
 
 def test_smoke_run_writes_a_checkpoint_and_tensorboard_events(tmp_path):
@@ -148,7 +149,8 @@ def test_detection_learns_well_above_the_all_clean_baseline(tmp_path):
     """eps 1.0 is easy to see: within ~60k steps (under a minute here) the rollout's detection accuracy
     must beat the all-clean baseline 1 - p_attack = 0.7 by a wide margin. Constant learning rate: annealed
     to 0 over a 30-iteration run, it would freeze the detector before it has learned."""
-    result = run(["--eps", "1.0", "--total-timesteps", "61440", "--no-anneal-lr", "--no-save-model"], tmp_path, timeout=600)
+    result = run(["--eps", "1.0", "--total-timesteps", "61440", "--no-anneal-lr", "--no-save-model"], tmp_path,
+                 timeout=600)
     assert result.returncode == 0, result.stderr
     accuracies = [float(a) for a in re.findall(r"det_acc ([0-9.]+)", result.stdout)]
     assert len(accuracies) == 30
@@ -158,12 +160,14 @@ def test_detection_learns_well_above_the_all_clean_baseline(tmp_path):
 def test_benchmark_runs_its_entries_and_writes_json(tmp_path):
     """The benchmark's plumbing (no timing is asserted): the two floors and TRIDENT, one round, one rollout."""
     out = tmp_path / "bench.json"
-    result = subprocess.run([sys.executable, script("benchmarks/bench.py"), "--steps", "2048", "--repeats", "1",
-                             "--only", "random", "random_bare", "trident_default", "--json", str(out)], capture_output=True, text=True, timeout=300)
+    command = [sys.executable, script("benchmarks/bench.py"), "--steps", "2048", "--repeats", "1",
+               "--only", "random", "random_bare", "trident_default", "--json", str(out)]
+    result = subprocess.run(command, capture_output=True, text=True, timeout=300)
     assert result.returncode == 0, result.stderr
     report = json.loads(out.read_text())
     trident = report["results"]["trident_default"]
     assert set(trident["phase_seconds"]) == {"rollout", "update"} and trident["accel"][0].startswith("accel: using")
     assert trident["sps"] > 0 and len(trident["sps_samples"]) == 1 and report["results"]["random"]["sps"] > 0
     assert report["results"]["random_bare"]["sps"] > 0
-    assert "x random actions, TRIDENT's vector env" in result.stdout and "x random actions, bare SyncVectorEnv" in result.stdout
+    assert "x random actions, TRIDENT's vector env" in result.stdout
+    assert "x random actions, bare SyncVectorEnv" in result.stdout

@@ -23,7 +23,8 @@ def test_detection_metrics_hand_computed():
     m = detection_metrics(labels, logits)
     assert (m["tp"], m["fp"], m["tn"], m["fn"]) == (2, 1, 2, 1)
     assert m["accuracy"] == pytest.approx(4 / 6)
-    assert m["precision"] == pytest.approx(2 / 3) and m["recall"] == pytest.approx(2 / 3) and m["f1"] == pytest.approx(2 / 3)
+    assert m["precision"] == pytest.approx(2 / 3) and m["recall"] == pytest.approx(2 / 3)
+    assert m["f1"] == pytest.approx(2 / 3)
     assert m["false_positive_rate"] == pytest.approx(1 / 3)
     assert m["roc_auc"] == pytest.approx(8 / 9)  # 8 of the 9 (attacked, clean) pairs ranked right
     assert m["oracle_tpr_at_1pct_fpr"] == pytest.approx(2 / 3) and m["oracle_tpr_at_5pct_fpr"] == pytest.approx(2 / 3)
@@ -47,9 +48,11 @@ def test_detection_metrics_undefined_cases_are_none_not_zero():
                 "mean_detection_delay"):
         assert clean_quiet[key] is None, key
     clean_noisy = detection_metrics([0, 0], [2.0, -2.0])  # fires on clean steps: precision is 0, defined
-    assert clean_noisy["precision"] == 0.0 and clean_noisy["false_positive_rate"] == 0.5 and clean_noisy["recall"] is None
+    assert clean_noisy["precision"] == 0.0 and clean_noisy["false_positive_rate"] == 0.5
+    assert clean_noisy["recall"] is None
     all_attacked = detection_metrics([1, 1], [2.0, -2.0])
-    assert all_attacked["false_positive_rate"] is None and all_attacked["roc_auc"] is None and all_attacked["recall"] == 0.5
+    assert all_attacked["false_positive_rate"] is None and all_attacked["roc_auc"] is None
+    assert all_attacked["recall"] == 0.5
     empty = detection_metrics([], [])
     assert empty["accuracy"] is None and empty["steps"] == 0
 
@@ -68,8 +71,8 @@ def test_confident_steps_do_not_tie_because_logits_are_ranked():
 
 def test_calibrated_threshold_is_scored_on_the_test_steps():
     m = detection_metrics([0, 0, 0, 1, 1, 1], [-3.0, -1.0, 1.5, 0.5, 2.0, 3.0], calibrated_threshold=1.0)
-    assert m["calibrated"] == {"threshold": 1.0, "recall": pytest.approx(2 / 3), "false_positive_rate": pytest.approx(1 / 3),
-                               "precision": pytest.approx(2 / 3)}
+    assert m["calibrated"] == {"threshold": 1.0, "recall": pytest.approx(2 / 3),
+                               "false_positive_rate": pytest.approx(1 / 3), "precision": pytest.approx(2 / 3)}
     assert m["recall"] == 1.0  # at logit 0
 
 
@@ -116,8 +119,8 @@ def test_gaussian_noise_std_is_in_the_units_of_eps(agent, space):
     radius, noise = attack_scale(agent, 100.0, 0.5, space)  # a ball too wide to clip anything
     obs = torch.zeros(1, OBS_DIM)
     generator = torch.Generator().manual_seed(0)
-    draws = torch.cat([attack_observation("gaussian", agent, obs, None, None, radius, noise_std=noise, generator=generator)
-                       for _ in range(4000)])
+    draws = torch.cat([attack_observation("gaussian", agent, obs, None, None, radius, noise_std=noise,
+                                          generator=generator) for _ in range(4000)])
     seen = agent.normalize(draws) * torch.sqrt(agent.obs_var + 1e-8) if space == "raw" else agent.normalize(draws)
     spread = (seen - seen.mean(0)).std(0)
     torch.testing.assert_close(spread, torch.full((OBS_DIM,), 0.5), rtol=0.08, atol=0)
@@ -172,8 +175,10 @@ def test_fgsm_and_pgd_lower_the_value_and_mad_raises_the_kl(agent):
             attacked = attack_observation(kind, agent, obs, state, start, radius, steps=10,
                                           generator=torch.Generator().manual_seed(0))
             assert torch.all(value(agent, attacked, state, start) < v_clean), kind
-        mad = attack_observation("mad", agent, obs, state, start, radius, steps=10, generator=torch.Generator().manual_seed(0))
-        rand = attack_observation("random", agent, obs, state, start, radius, generator=torch.Generator().manual_seed(0))
+        mad = attack_observation("mad", agent, obs, state, start, radius, steps=10,
+                                 generator=torch.Generator().manual_seed(0))
+        rand = attack_observation("random", agent, obs, state, start, radius,
+                                  generator=torch.Generator().manual_seed(0))
         assert torch.all(policy_kl(agent, obs, mad, state, start) > policy_kl(agent, obs, rand, state, start))
 
 
@@ -220,7 +225,8 @@ def test_an_agent_whose_step_is_not_its_lstm_cell_is_attacked_through_its_own_st
 # ---- the CLI on a tiny real checkpoint ----
 
 def run_eval(args, cwd):
-    return subprocess.run([sys.executable, script("eval.py"), *args], cwd=cwd, capture_output=True, text=True, timeout=600)
+    command = [sys.executable, script("eval.py"), *args]
+    return subprocess.run(command, cwd=cwd, capture_output=True, text=True, timeout=600)
 
 
 @pytest.fixture(scope="module")
@@ -238,8 +244,9 @@ def tiny_checkpoint(tmp_path_factory):
 def test_eval_of_a_tiny_checkpoint_writes_every_field(tiny_checkpoint, tmp_path):
     out = tmp_path / "out" / "table.json"
     attacks = ["fgsm", "pgd", "mad", "random", "gaussian", "adaptive", "none"]
-    result = run_eval([tiny_checkpoint, "--attack", *attacks, "--episodes", "2", "--num-envs", "2", "--attack-steps", "2",
-                       "--calibration-episodes", "1", "--json", str(out), "--no-progress"], tmp_path)
+    result = run_eval([tiny_checkpoint, "--attack", *attacks, "--episodes", "2", "--num-envs", "2",
+                       "--attack-steps", "2", "--calibration-episodes", "1", "--json", str(out), "--no-progress"],
+                      tmp_path)
     assert result.returncode == 0, result.stderr
     assert "| Attacked (fgsm) | 0.15 |" in result.stdout and "| Clean | 0.15 |" in result.stdout
     report = json.loads(out.read_text())
@@ -252,8 +259,9 @@ def test_eval_of_a_tiny_checkpoint_writes_every_field(tiny_checkpoint, tmp_path)
         assert r["eps"] == 0.15 and r["attack_space"] == "raw"
         assert r["mean"] == pytest.approx(np.mean(r["returns"])) and r["best"] == max(r["returns"])
         d = r["detection"]
-        assert set(d) >= {"accuracy", "precision", "recall", "f1", "false_positive_rate", "roc_auc", "oracle_tpr_at_1pct_fpr",
-                          "oracle_tpr_at_5pct_fpr", "calibrated", "mean_detection_delay", "missed_attack_runs"}
+        assert set(d) >= {"accuracy", "precision", "recall", "f1", "false_positive_rate", "roc_auc",
+                          "oracle_tpr_at_1pct_fpr", "oracle_tpr_at_5pct_fpr", "calibrated", "mean_detection_delay",
+                          "missed_attack_runs"}
         assert d["steps"] == 2 * 999  # an episode's first step has no Phi_{t-1}
         assert d["calibrated"]["threshold"] == entry["calibrated_threshold"]
     clean = entry["results"][-1]["detection"]

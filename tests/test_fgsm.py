@@ -50,7 +50,8 @@ def test_fgsm_does_not_advance_the_lstm_state():
     agent = make_agent()
     state = random_state(NUM_ENVS)
     before = (state[0].clone(), state[1].clone())
-    fgsm_attack(agent, torch.randn(NUM_ENVS, OBS_DIM), state, torch.zeros(NUM_ENVS), EPS, torch.ones(NUM_ENVS, dtype=torch.bool))
+    every_env = torch.ones(NUM_ENVS, dtype=torch.bool)
+    fgsm_attack(agent, torch.randn(NUM_ENVS, OBS_DIM), state, torch.zeros(NUM_ENVS), EPS, every_env)
     assert torch.equal(state[0], before[0]) and torch.equal(state[1], before[1])
     assert all(p.grad is None for p in agent.parameters())  # no weight gradients left behind either
 
@@ -62,7 +63,8 @@ def test_batched_fgsm_equals_per_env_fgsm():
     mask = torch.tensor([True, True, False, True, True, False, True, True])
     batched = fgsm_attack(agent, obs, state, start, EPS, mask)
     for e in range(NUM_ENVS):
-        single = fgsm_attack(agent, obs[e : e + 1], (state[0][:, e : e + 1], state[1][:, e : e + 1]), start[e : e + 1], EPS, mask[e : e + 1])
+        env_state = (state[0][:, e : e + 1], state[1][:, e : e + 1])
+        single = fgsm_attack(agent, obs[e : e + 1], env_state, start[e : e + 1], EPS, mask[e : e + 1])
         torch.testing.assert_close(batched[e : e + 1], single)
 
 
@@ -74,7 +76,8 @@ def test_rollout_step_labels_attacked_only_where_a_perturbation_reached_the_agen
     assert torch.equal(labels, mask) and torch.equal(labels, (obs_norm != clean_norm).any(1))
     assert not rollout_step(agent, obs, state, start, mask, 0.0, "raw")[-1].any()  # eps 0: nothing applied, y = 0
     agent.obs_count.fill_(1e9)  # statistics that this batch barely moves
-    far = agent.obs_mean + 1e3 * torch.sqrt(agent.obs_var)  # every dimension past the clip: no gradient, no perturbation
+    # every dimension past the clip: no gradient, no perturbation
+    far = agent.obs_mean + 1e3 * torch.sqrt(agent.obs_var)
     *_, labels = rollout_step(agent, far.expand(NUM_ENVS, OBS_DIM), state, start, mask, EPS, "raw")
     assert not labels.any()
 

@@ -1,4 +1,5 @@
-"""trident_mixture.py (attacks drawn from a set, eps from a range, sensor noise labelled clean) and eval.py --correct."""
+"""trident_mixture.py (attacks drawn from a set, eps from a range, sensor noise labelled clean) and eval.py's
+--correct."""
 import glob
 import json
 import subprocess

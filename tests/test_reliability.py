@@ -96,7 +96,8 @@ def test_a_truncated_real_checkpoint_is_refused_and_left_as_it_is(tmp_path):
 
 
 @pytest.mark.parametrize("name, accel", [("trident_ppo_lstm", "off"), ("trident_ppo_lstm", "auto"),
-                                         ("nodetect_ablation", "off"), ("nodetect_ablation", "auto"), ("ff_ablation", None)])
+                                         ("nodetect_ablation", "off"), ("nodetect_ablation", "auto"),
+                                         ("ff_ablation", None)])
 def test_the_same_seed_gives_the_same_losses(name, accel, tmp_path):
     runs = []
     for k in range(2):
