@@ -12,8 +12,9 @@ attack mask and noise from generators seeded with the same number, and the agent
 of one: batched matmuls round differently with the batch size), so an episode's numbers depend on
 nothing but its index: not on --num-envs, nor on which episode ends first. The episode set is always
 indices 0..N-1. The detector's threshold: logit 0 (P = 0.5, the paper's) for accuracy, precision, recall;
-`calibrated` is the threshold that flags --calibration-fpr of the steps of clean episodes from a separate
-seed range (--calibration-seed), deployable because it never sees the test episodes; `oracle_*` are
+`calibrated` is the threshold that flags --calibration-fpr of the steps of clean episodes (with sensor noise
+under --calibration-noise) from a separate seed range (--calibration-seed), deployable because it never sees
+the test episodes; `oracle_*` are
 TPR at 1%/5% FPR with the threshold picked on the test episodes themselves (an upper bound).
 
 Each checkpoint is rebuilt by its own script's `load_agent` (dispatch on the recorded algo). The agent
@@ -74,6 +75,9 @@ class Args:
     """clean episodes (seeds --calibration-seed + k) that set the calibrated threshold; 0: no calibration"""
     calibration_fpr: float = 0.01
     """false-positive rate the calibrated threshold gives on the calibration episodes"""
+    calibration_noise: bool = False
+    """calibrate on clean episodes with gaussian sensor noise (--noise-std) at every step, the threshold a
+    deployment with noisy sensors would set (one --eps: the noise is clipped to its ball)"""
     num_envs: int = 8
     """episodes stepped side by side (each is computed alone, so no number depends on this)"""
     seed: int = 1_000_000
@@ -372,9 +376,12 @@ def run_episodes(agent, env_id, kind, episodes, seed, eps, p_attack, attack_spac
     return results
 
 
-def calibrate(agent, env_id, episodes, seed, fpr, num_envs, progress=True):
-    """The logit threshold that flags a fraction fpr of the clean steps of episodes seed + 0..episodes-1."""
-    runs = run_episodes(agent, env_id, "none", episodes, seed, 0.0, 0.0, "raw", num_envs=num_envs, progress=progress)
+def calibrate(agent, env_id, episodes, seed, fpr, num_envs, progress=True, noise=None):
+    """The logit threshold that flags a fraction fpr of the clean steps of episodes seed + 0..episodes-1;
+    noise = (eps, noise_std, attack_space): every step carries eval's gaussian sensor noise (labelled clean)."""
+    kind, eps, noise_std, space = ("none", 0.0, None, "raw") if noise is None else ("gaussian", *noise)
+    runs = run_episodes(agent, env_id, kind, episodes, seed, eps, 0.0, space, noise_std=noise_std, num_envs=num_envs,
+                        progress=progress)
     clean_logits = np.concatenate([r["logits"] for r in runs])
     return float(np.quantile(clean_logits, 1.0 - fpr, method="higher"))
 
@@ -449,6 +456,8 @@ def main(args):
         fail(f"--noise-std must be a finite number >= 0, got {args.noise_std}")
     if not (math.isfinite(args.kappa) and args.kappa >= 0) or not 0 < args.calibration_fpr < 1:
         fail("--kappa must be a finite number >= 0 and --calibration-fpr in (0, 1)")
+    if args.calibration_noise and (args.eps is not None and len(args.eps) != 1 or args.calibration_episodes == 0):
+        fail("--calibration-noise calibrates on one noise level: give one --eps and --calibration-episodes >= 1")
     torch.set_num_threads(args.threads)
     torch.distributions.Distribution.set_default_validate_args(False)
     loaded = [(path, *load(path)) for path in args.checkpoints]  # every file checked before any episode runs
@@ -460,15 +469,19 @@ def main(args):
         train = checkpoint["args"]
         p_attack = args.p_attack if args.p_attack is not None else train.get("p_attack", 0.3)
         space = args.attack_space or train.get("attack_space", "raw")
-        threshold = None
+        threshold, noise = None, None
+        if args.calibration_noise:
+            eps = (args.eps or [train.get("eps", 0.15)])[0]
+            noise = (eps, args.noise_std if args.noise_std is not None else eps / 2, space)
         if hasattr(agent, "detect") and args.calibration_episodes > 0:
             threshold = calibrate(agent, checkpoint["env_id"], args.calibration_episodes, args.calibration_seed,
-                                  args.calibration_fpr, args.num_envs, args.progress)
+                                  args.calibration_fpr, args.num_envs, args.progress, noise)
+            noisy = f" with gaussian noise std {noise[1]:g} ({space})" if noise else ""
             print(f"{path}: calibrated threshold logit {threshold:.3f} ({100 * args.calibration_fpr:g}% FPR on "
-                  f"{args.calibration_episodes} clean episodes, seeds {args.calibration_seed}+)", flush=True)
+                  f"{args.calibration_episodes} clean episodes{noisy}, seeds {args.calibration_seed}+)", flush=True)
         entry = {"path": path, "algo": checkpoint["algo"], "env_id": checkpoint["env_id"],
                  "global_step": checkpoint.get("global_step"), "train_seed": train.get("seed"),
-                 "calibrated_threshold": threshold, "results": []}
+                 "calibrated_threshold": threshold, "calibration_noise_std": noise and noise[1], "results": []}
         for eps in args.eps or [train.get("eps", 0.15)]:
             noise_std = args.noise_std if args.noise_std is not None else eps / 2
             for kind in args.attack:

@@ -282,6 +282,29 @@ def test_each_eps_gets_its_own_row(tiny_checkpoint, tmp_path):
     assert rows[0]["detection"]["calibrated"] is None
 
 
+def test_calibration_noise_sets_the_threshold_on_noisy_clean_steps(tiny_checkpoint, tmp_path):
+    """Calibrated on the very episodes it is then tested on (same seeds, same noise draws), the noisy
+    threshold flags --calibration-fpr of their steps, to one step."""
+    entries = {}
+    for flags in ([], ["--calibration-noise"]):
+        out = tmp_path / f"calibration{len(flags)}.json"
+        result = run_eval([tiny_checkpoint, "--attack", "gaussian", "--episodes", "2", "--calibration-episodes", "2",
+                           "--calibration-seed", "1000000", "--calibration-fpr", "0.05", "--json", str(out),
+                           "--no-progress", *flags], tmp_path)
+        assert result.returncode == 0, result.stderr
+        (entries[bool(flags)],) = json.loads(out.read_text())["checkpoints"]
+    assert entries[True]["calibration_noise_std"] == 0.075 and entries[False]["calibration_noise_std"] is None
+    assert entries[True]["calibrated_threshold"] != entries[False]["calibrated_threshold"]
+    flagged = entries[True]["results"][0]["detection"]["calibrated"]["false_positive_rate"]
+    assert 0.05 - 1 / 1998 <= flagged <= 0.05
+
+
+def test_calibration_noise_with_several_eps_is_refused_in_one_line(tiny_checkpoint, tmp_path):
+    result = run_eval([tiny_checkpoint, "--calibration-noise", "--eps", "0.1", "0.2", "--no-progress"], tmp_path)
+    assert result.returncode != 0 and "--calibration-noise calibrates on one noise level" in result.stderr
+    assert "Traceback" not in result.stderr and len(result.stderr.strip().splitlines()) == 1
+
+
 def test_episode_results_do_not_depend_on_the_number_of_envs(tiny_checkpoint, tmp_path):
     """Episode k is seeded by its index and draws its masks and noise from its own generator."""
     returns = {}
