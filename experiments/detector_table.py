@@ -1,11 +1,13 @@
 """The detector table of docs/detector.md: per model and attack, the return, the recall (or the share of steps
-flagged where nothing attacked) at eval.py's calibrated threshold, and the return with each repair (--correct)
-beside the return without it on the same episodes.
+flagged where nothing attacked) at eval.py's calibrated threshold and at the threshold calibrated on noisy clean
+steps (eval.py --calibration-noise), and the return with each repair (--correct) beside the return without it on
+the same episodes.
 
     python experiments/detector_table.py results/sweeps/paper/trident_ppo_lstm__HalfCheetah-v5__default__seed1 \\
         results/sweeps/detector/trident_mixture__HalfCheetah-v5__default__seed1 --out results/tables/detector
 
-Reads each job folder's eval_main/noise/strong.json (the attacks) and eval_project/predict.json (the repairs).
+Reads each job folder's eval_main/noise/strong.json (the attacks), eval_noisecal.json (the noise-calibrated
+threshold) and eval_project/predict.json (the repairs); a missing file leaves its columns empty.
 Episode k of every evaluation is the same episode (seed 1,000,000 + k), so a repair's first n episodes are
 compared with the first n of the unrepaired evaluation of that attack.
 """
@@ -20,6 +22,7 @@ import tyro
 
 ATTACK_LABELS = ("main", "noise", "strong")
 REPAIRS = ("project", "predict")
+NOISE_CALIBRATED = "noisecal"
 ORDER = ("fgsm", "pgd", "random", "mad", "adaptive", "gaussian", "none")
 
 
@@ -54,6 +57,11 @@ def table(folder):
                "recall": cal and cal["recall"], "flagged_not_attacked": cal and cal["false_positive_rate"],
                "recall_at_logit_0": r["detection"] and r["detection"]["recall"],
                "flagged_not_attacked_at_logit_0": r["detection"] and r["detection"]["false_positive_rate"]}
+        noisy = next((x for x in rows_of(folder, NOISE_CALIBRATED) if x["attack"] == attack), None)
+        if noisy and noisy["detection"]:
+            cal = noisy["detection"]["calibrated"]
+            row[NOISE_CALIBRATED] = {"episodes": noisy["episodes"], "threshold": cal["threshold"],
+                                     "recall": cal["recall"], "flagged_not_attacked": cal["false_positive_rate"]}
         for repair in REPAIRS:
             fixed = next((x for x in rows_of(folder, repair) if x["attack"] == attack), None)
             if fixed:
@@ -71,7 +79,8 @@ def pct(x):
 
 def markdown(models):
     lines = ["| model | attack | episodes | return | recall | flagged, not attacked | at P 0.5: recall, flagged | "
-             "project: return (same episodes unrepaired), repaired steps | predict: the same |", "|---" * 9 + "|"]
+             "noise-calibrated: recall, flagged (episodes) | "
+             "project: return (same episodes unrepaired), repaired steps | predict: the same |", "|---" * 10 + "|"]
     for m in models:
         name = m["arm"].split("__")[0] + ("" if m["seed"] is None else f" seed {m['seed']}")
         for r in m["rows"]:
@@ -80,9 +89,12 @@ def markdown(models):
                 x = r.get(repair)
                 cells.append("-" if not x else f"{x['mean']:.0f} ({x['unrepaired_mean']:.0f}), "
                              f"{pct(x['repaired_step_rate'])}")
+            noisy = r.get(NOISE_CALIBRATED)
+            noisy = "-" if not noisy else (f"{pct(noisy['recall'])}, {pct(noisy['flagged_not_attacked'])} "
+                                           f"({noisy['episodes']})")
             lines.append(f"| {name} | {r['attack']} | {r['episodes']} | {r['mean']:.2f} ± {r['std']:.2f} | "
                          f"{pct(r['recall'])} | {pct(r['flagged_not_attacked'])} | {pct(r['recall_at_logit_0'])}, "
-                         f"{pct(r['flagged_not_attacked_at_logit_0'])} | {cells[0]} | {cells[1]} |")
+                         f"{pct(r['flagged_not_attacked_at_logit_0'])} | {noisy} | {cells[0]} | {cells[1]} |")
     return "\n".join(lines) + "\n"
 
 

@@ -15,7 +15,8 @@ FIG3="fig3=--attack fgsm --episodes 10 --eps $(seq -s ' ' 0.01 0.01 0.20)"
 ATTACKS="fgsm pgd random mad gaussian none"                           # every attack, for the repairs
 BEYOND=("$MAIN" "noise=--attack random gaussian --episodes 200" "strong=--attack pgd mad adaptive --episodes 50"
         "project=--attack $ATTACKS --episodes 20 --correct project"
-        "predict=--attack $ATTACKS --episodes 20 --correct predict")
+        "predict=--attack $ATTACKS --episodes 20 --correct predict"
+        "noisecal=--attack fgsm pgd random mad gaussian none --episodes 20 --calibration-noise")  # noisy threshold
 sweep() { python experiments/sweep.py --name paper "$@"; }
 tables() { [[ " ${SWEEP_FLAGS} " == *" --dry-run "* ]] || python experiments/aggregate.py results/sweeps/paper "$@"; }
 SWEEP_FLAGS="$*"

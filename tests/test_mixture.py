@@ -245,7 +245,8 @@ def test_the_detector_table_sets_each_repair_beside_the_same_episodes_unrepaired
 
     job = tmp_path / "job"
     for label, flags in (("main", ["--attack", "fgsm", "none", "--episodes", "3"]),
-                         ("project", ["--attack", "fgsm", "--episodes", "2", "--correct", "project"])):
+                         ("project", ["--attack", "fgsm", "--episodes", "2", "--correct", "project"]),
+                         ("noisecal", ["--attack", "fgsm", "gaussian", "--episodes", "1", "--calibration-noise"])):
         subprocess.run([sys.executable, script("eval.py"), trident_checkpoint, *flags, "--calibration-episodes", "1",
                         "--json", str(job / f"eval_{label}.json"), "--no-progress"], check=True, capture_output=True,
                        timeout=300)
@@ -255,5 +256,8 @@ def test_the_detector_table_sets_each_repair_beside_the_same_episodes_unrepaired
     assert (fgsm["attack"], clean["attack"]) == ("fgsm", "none") and fgsm["mean"] == main["fgsm"]["mean"]
     assert fgsm["recall"] == main["fgsm"]["detection"]["calibrated"]["recall"]
     assert fgsm["project"]["unrepaired_mean"] == pytest.approx(np.mean(main["fgsm"]["returns"][:2]))
+    noisy = json.loads((job / "eval_noisecal.json").read_text())["checkpoints"][0]
+    assert fgsm["noisecal"]["recall"] == noisy["results"][0]["detection"]["calibrated"]["recall"]
+    assert fgsm["noisecal"]["threshold"] == noisy["calibrated_threshold"] and "noisecal" not in clean
     assert 0 < fgsm["project"]["repaired_step_rate"] <= 1 and "project" not in clean
     assert "| job | fgsm | 3 |" in (tmp_path / "table.md").read_text()  # a folder without job.json: its name
