@@ -20,6 +20,8 @@ from typing import List
 import numpy as np
 import tyro
 
+from aggregate import pct  # experiments/ is the script's folder: on sys.path
+
 ATTACK_LABELS = ("main", "noise", "strong")
 REPAIRS = ("project", "predict")
 NOISE_CALIBRATED = "noisecal"
@@ -71,10 +73,6 @@ def table(folder):
                                "repaired_step_rate": fixed["corrected_steps"] / sum(fixed["lengths"])}
         out.append(row)
     return {"folder": str(folder), "arm": job.get("arm", Path(folder).name), "seed": job.get("seed"), "rows": out}
-
-
-def pct(x):
-    return "-" if x is None else f"{100 * x:.2f}%"
 
 
 def markdown(models):
