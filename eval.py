@@ -14,8 +14,8 @@ nothing but its index: not on --num-envs, nor on which episode ends first. The e
 indices 0..N-1. The detector's threshold: logit 0 (P = 0.5, the paper's) for accuracy, precision, recall;
 `calibrated` is the threshold that flags --calibration-fpr of the steps of clean episodes (with sensor noise
 under --calibration-noise) from a separate seed range (--calibration-seed), deployable because it never sees
-the test episodes; `oracle_*` are
-TPR at 1%/5% FPR with the threshold picked on the test episodes themselves (an upper bound).
+the test episodes; `oracle_*` are TPR at 1%/5% FPR with the threshold picked on the test episodes themselves
+(an upper bound).
 
 Each checkpoint is rebuilt by its own script's `load_agent` (dispatch on the recorded algo). The agent
 eval drives must have:
