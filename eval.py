@@ -465,15 +465,16 @@ def main(args):
         if args.correct != "none" and not (hasattr(agent, "detect") and hasattr(agent, "predictor")):
             fail(f"--correct {args.correct}: {path} has no detector that predicts the observation to repair with")
     report = {"eval_args": asdict(args), "checkpoints": []}
+    noise_std_at = lambda eps: args.noise_std if args.noise_std is not None else eps / 2  # noqa: E731
     for path, agent, checkpoint in loaded:
         train = checkpoint["args"]
         p_attack = args.p_attack if args.p_attack is not None else train.get("p_attack", 0.3)
         space = args.attack_space or train.get("attack_space", "raw")
         threshold, noise = None, None
-        if args.calibration_noise:
-            eps = (args.eps or [train.get("eps", 0.15)])[0]
-            noise = (eps, args.noise_std if args.noise_std is not None else eps / 2, space)
         if hasattr(agent, "detect") and args.calibration_episodes > 0:
+            if args.calibration_noise:
+                eps = (args.eps or [train.get("eps", 0.15)])[0]
+                noise = (eps, noise_std_at(eps), space)
             threshold = calibrate(agent, checkpoint["env_id"], args.calibration_episodes, args.calibration_seed,
                                   args.calibration_fpr, args.num_envs, args.progress, noise)
             noisy = f" with gaussian noise std {noise[1]:g} ({space})" if noise else ""
@@ -483,7 +484,7 @@ def main(args):
                  "global_step": checkpoint.get("global_step"), "train_seed": train.get("seed"),
                  "calibrated_threshold": threshold, "calibration_noise_std": noise and noise[1], "results": []}
         for eps in args.eps or [train.get("eps", 0.15)]:
-            noise_std = args.noise_std if args.noise_std is not None else eps / 2
+            noise_std = noise_std_at(eps)
             for kind in args.attack:
                 r = evaluate(agent, checkpoint["env_id"], kind, args.episodes, eps, p_attack, space, args.attack_steps,
                              noise_std, args.num_envs, args.seed, threshold, args.kappa, args.progress, args.correct)
