@@ -1,7 +1,8 @@
-"""The detector table of docs/detector.md: per model and attack, the return, the recall (or the share of steps
+"""The detector tables of docs/detector.md: per model and attack, the return, the recall (or the share of steps
 flagged where nothing attacked) at eval.py's calibrated threshold and at the threshold calibrated on noisy clean
 steps (eval.py --calibration-noise), and the return with each repair (--correct) beside the return without it on
-the same episodes.
+the same episodes; then one line per arm (the jobs of one script and flags), its seeds averaged: the issue's goals
+side by side for the paper's detector, the mixture and the mixture with each piece removed or added.
 
     python experiments/detector_table.py results/sweeps/paper/trident_ppo_lstm__HalfCheetah-v5__default__seed1 \\
         results/sweeps/detector/trident_mixture__HalfCheetah-v5__default__seed1 --out results/tables/detector
@@ -12,6 +13,7 @@ Episode k of every evaluation is the same episode (seed 1,000,000 + k), so a rep
 compared with the first n of the unrepaired evaluation of that attack.
 """
 import json
+import re
 import sys
 from dataclasses import dataclass
 from pathlib import Path
@@ -26,6 +28,7 @@ ATTACK_LABELS = ("main", "noise", "strong")
 REPAIRS = ("project", "predict")
 NOISE_CALIBRATED = "noisecal"
 ORDER = ("fgsm", "pgd", "random", "mad", "adaptive", "gaussian", "none")
+GOAL_ATTACKS = ("fgsm", "pgd", "random", "mad")  # the issue's goal: recall >= 90% for each
 
 
 @dataclass
@@ -72,7 +75,72 @@ def table(folder):
                                "unrepaired_mean": float(np.mean(r["returns"][:n])),  # the same n episodes
                                "repaired_step_rate": fixed["corrected_steps"] / sum(fixed["lengths"])}
         out.append(row)
-    return {"folder": str(folder), "arm": job.get("arm", Path(folder).name), "seed": job.get("seed"), "rows": out}
+    name = re.fullmatch(r"(.*)__seed(\d+)", Path(folder).name)  # a job not yet complete has no job.json
+    arm, seed = (name[1], int(name[2])) if name else (Path(folder).name, None)
+    return {"folder": str(folder), "arm": job.get("arm", arm), "seed": job.get("seed", seed), "rows": out}
+
+
+def spread(values):
+    """mean, std (None for one value) and count over the seeds that have a value; None where none has."""
+    values = [v for v in values if v is not None]
+    return None if not values else {"mean": float(np.mean(values)), "n": len(values),
+                                    "std": float(np.std(values, ddof=1)) if len(values) > 1 else None}
+
+
+def over_seeds(models):
+    """One entry per arm, in the order the arms first appear: each goal's value averaged over the arm's seeds."""
+    arms = {}
+    for m in models:
+        arms.setdefault(m["arm"], []).append(m)
+    out = []
+    for arm, members in arms.items():
+        rows = [{r["attack"]: r for r in m["rows"]} for m in members]
+
+        def over(attack, get):
+            return spread(get(r[attack]) if attack in r else None for r in rows)
+
+        out.append({
+            "arm": arm, "seeds": [m["seed"] for m in members],
+            "return": {a: over(a, lambda r: r["mean"]) for a in ("none", "fgsm")},
+            "recall": {a: over(a, lambda r: r["recall"]) for a in GOAL_ATTACKS + ("adaptive",)},
+            "flagged": {a: over(a, lambda r: r["flagged_not_attacked"]) for a in ("gaussian", "none")},
+            "adaptive_return_vs_clean": spread(r["adaptive"]["mean"] / r["none"]["mean"] - 1 for r in rows
+                                               if "adaptive" in r and "none" in r),
+            NOISE_CALIBRATED: {a: over(a, lambda r: r.get(NOISE_CALIBRATED) and r[NOISE_CALIBRATED][
+                "flagged_not_attacked" if a == "gaussian" else "recall"]) for a in GOAL_ATTACKS + ("gaussian",)},
+        })
+    return out
+
+
+def arm_title(arm):
+    """trident_mixture__HalfCheetah-v5__attacks=fgsm -> trident_mixture, attacks=fgsm"""
+    script, _, flags = (arm.split("__") + ["", ""])[:3]
+    return script if flags in ("", "default") else f"{script}, {flags.replace('__', ', ')}"
+
+
+def summary_markdown(arms):
+    def cell(x, fmt, seeds):
+        if x is None:
+            return "-"
+        text = fmt(x["mean"]) + ("" if x["std"] is None or fmt is pct else f" ± {fmt(x['std'])}")
+        return text + ("" if x["n"] == seeds else f" ({x['n']})")  # fewer seeds than the arm has: say how many
+
+    number = lambda v: f"{v:.0f}"  # noqa: E731
+    lines = ["| arm | seeds | clean return | FGSM return | recall: fgsm | pgd | random | mad | gaussian flagged | "
+             "clean flagged | adaptive: recall, return vs clean | noisy threshold: fgsm | pgd | random | mad | "
+             "gaussian flagged |", "|---" * 16 + "|"]
+    for a in arms:
+        n = len(a["seeds"])
+        vs = a["adaptive_return_vs_clean"]
+        vs = "-" if vs is None else f"{100 * vs['mean']:+.1f}%" + ("" if vs["n"] == n else f" ({vs['n']})")
+        lines.append("| " + " | ".join(
+            [arm_title(a["arm"]), ", ".join(map(str, a["seeds"]))]
+            + [cell(a["return"][k], number, n) for k in ("none", "fgsm")]
+            + [cell(a["recall"][k], pct, n) for k in GOAL_ATTACKS]
+            + [cell(a["flagged"][k], pct, n) for k in ("gaussian", "none")]
+            + [f"{cell(a['recall']['adaptive'], pct, n)}, {vs}"]
+            + [cell(a[NOISE_CALIBRATED][k], pct, n) for k in GOAL_ATTACKS + ("gaussian",)]) + " |")
+    return "\n".join(lines) + "\n"
 
 
 def markdown(models):
@@ -98,12 +166,15 @@ def markdown(models):
 
 def main(args):
     models = [table(folder) for folder in args.jobs]
+    arms = over_seeds(models)
     Path(args.out).parent.mkdir(parents=True, exist_ok=True)
-    Path(f"{args.out}.json").write_text(json.dumps({"jobs": args.jobs, "models": models}, indent=1))
-    Path(f"{args.out}.md").write_text(markdown(models))
-    print(markdown(models))
+    Path(f"{args.out}.json").write_text(json.dumps({"jobs": args.jobs, "models": models, "arms": arms}, indent=1))
+    text = (f"## Per arm, over its seeds (at the calibrated threshold unless named)\n\n{summary_markdown(arms)}\n"
+            f"## Per model\n\n{markdown(models)}")
+    Path(f"{args.out}.md").write_text(text)
+    print(text)
     print(f"wrote {args.out}.json, {args.out}.md")
-    return {"models": models}
+    return {"models": models, "arms": arms}
 
 
 if __name__ == "__main__":

@@ -52,7 +52,11 @@ if [[ $what == detector ]]; then    # beyond: the mixture against the default (T
     done
     [[ " ${SWEEP_FLAGS} " == *" --dry-run "* ]] || python experiments/aggregate.py results/sweeps/paper \
         results/sweeps/detector --only trident_ppo_lstm trident_mixture --seeds 1 2 3 --labels "${BEYOND[@]%%=*}" \
-        --out results/tables/detector --compare trident_mixture__HalfCheetah-v5__default:trident_ppo_lstm
+        --out results/tables/detector_seeds --compare trident_mixture__HalfCheetah-v5__default:trident_ppo_lstm
+    D=results/sweeps/detector/trident_mixture__HalfCheetah-v5    # the side-by-side table: every model, then per arm
+    [[ " ${SWEEP_FLAGS} " == *" --dry-run "* ]] || python experiments/detector_table.py \
+        results/sweeps/paper/trident_ppo_lstm__HalfCheetah-v5__default__seed[123] ${D}__default__seed[123] \
+        ${D}__{attacks,eps-range,noise-prob}=*__seed1 --out results/tables/detector
 fi
 if [[ $what == tasks ]]; then       # beyond: the terminating MuJoCo tasks, one 1M-step run each
     python experiments/sweep.py --name tasks --scripts trident_ppo_lstm.py --env-ids Hopper-v5 Walker2d-v5 Ant-v5 \

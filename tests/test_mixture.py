@@ -261,3 +261,25 @@ def test_the_detector_table_sets_each_repair_beside_the_same_episodes_unrepaired
     assert fgsm["noisecal"]["threshold"] == noisy["calibrated_threshold"] and "noisecal" not in clean
     assert 0 < fgsm["project"]["repaired_step_rate"] <= 1 and "project" not in clean
     assert "| job | fgsm | 3 |" in (tmp_path / "table.md").read_text()  # a folder without job.json: its name
+
+
+def test_the_detector_table_averages_an_arm_over_its_seeds_and_counts_those_missing(trident_checkpoint, tmp_path):
+    sys.path.insert(0, script("experiments"))
+    import detector_table
+
+    first, second = tmp_path / "arm__seed1", tmp_path / "arm__seed2"  # job folders not yet complete: no job.json
+    for label, flags in (("main", ["--attack", "fgsm", "none", "--episodes", "2"]),
+                         ("noisecal", ["--attack", "fgsm", "--episodes", "1", "--calibration-noise"])):
+        subprocess.run([sys.executable, script("eval.py"), trident_checkpoint, *flags, "--calibration-episodes", "1",
+                        "--json", str(first / f"eval_{label}.json"), "--no-progress"], check=True, capture_output=True,
+                       timeout=300)
+    second.mkdir()
+    (second / "eval_main.json").write_text((first / "eval_main.json").read_text())  # seed 2: no noisecal
+    (arm,) = detector_table.main(detector_table.Args(jobs=[str(first), str(second)], out=str(tmp_path / "t")))["arms"]
+    main = {r["attack"]: r for r in json.loads((first / "eval_main.json").read_text())["checkpoints"][0]["results"]}
+    assert arm["arm"] == "arm" and arm["seeds"] == [1, 2]
+    assert arm["return"]["fgsm"] == {"mean": pytest.approx(main["fgsm"]["mean"]), "n": 2, "std": 0.0}
+    clean_fpr = main["none"]["detection"]["calibrated"]["false_positive_rate"]
+    assert arm["flagged"]["none"]["mean"] == pytest.approx(clean_fpr)
+    assert arm["noisecal"]["fgsm"]["n"] == 1 and arm["recall"]["pgd"] is None
+    assert f"| arm | 1, 2 | {main['none']['mean']:.0f} ± 0 |" in (tmp_path / "t.md").read_text()
