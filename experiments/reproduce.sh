@@ -17,6 +17,7 @@ BEYOND=("$MAIN" "noise=--attack random gaussian --episodes 200" "strong=--attack
         "project=--attack $ATTACKS --episodes 20 --correct project"
         "predict=--attack $ATTACKS --episodes 20 --correct predict"
         "noisecal=--attack fgsm pgd random mad gaussian none --episodes 20 --calibration-noise")  # noisy threshold
+PIECES=("${BEYOND[@]:0:3}" "${BEYOND[5]}")  # a piece removed or added: the detection goals (no repairs)
 sweep() { python experiments/sweep.py --name paper "$@"; }
 tables() { [[ " ${SWEEP_FLAGS} " == *" --dry-run "* ]] || python experiments/aggregate.py results/sweeps/paper "$@"; }
 SWEEP_FLAGS="$*"
@@ -48,7 +49,7 @@ if [[ $what == detector ]]; then    # beyond: the mixture against the default (T
     python experiments/sweep.py --name detector --scripts trident_mixture.py --seeds 1 2 3 --evals "${BEYOND[@]}" "$@"
     for piece in attacks=fgsm eps-range=None noise-prob=0 attacks=fgsm+pgd+random+mad+adaptive; do  # 1 removed/added
         python experiments/sweep.py --name detector --scripts trident_mixture.py --grid $piece --seeds 1 \
-            --evals "${BEYOND[@]}" "$@"
+            --evals "${PIECES[@]}" "$@"
     done
     [[ " ${SWEEP_FLAGS} " == *" --dry-run "* ]] || python experiments/aggregate.py results/sweeps/paper \
         results/sweeps/detector --only trident_ppo_lstm trident_mixture --seeds 1 2 3 --labels "${BEYOND[@]%%=*}" \
