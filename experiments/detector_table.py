@@ -8,7 +8,8 @@ side by side for the paper's detector, the mixture and the mixture with each pie
         results/sweeps/detector/trident_mixture__HalfCheetah-v5__default__seed1 --out results/tables/detector
 
 Reads each job folder's eval_main/noise/strong.json (the attacks), eval_noisecal.json (the noise-calibrated
-threshold) and eval_project/predict.json (the repairs); a missing file leaves its columns empty.
+threshold) and eval_project/predict.json (the repairs; the adaptive attack's in eval_project/predict_adaptive.json);
+a missing file leaves its columns empty.
 Episode k of every evaluation is the same episode (seed 1,000,000 + k), so a repair's first n episodes are
 compared with the first n of the unrepaired evaluation of that attack.
 """
@@ -68,7 +69,8 @@ def table(folder):
             row[NOISE_CALIBRATED] = {"episodes": noisy["episodes"], "threshold": cal["threshold"],
                                      "recall": cal["recall"], "flagged_not_attacked": cal["false_positive_rate"]}
         for repair in REPAIRS:
-            fixed = next((x for x in rows_of(folder, repair) if x["attack"] == attack), None)
+            fixed = next((x for x in rows_of(folder, repair) + rows_of(folder, f"{repair}_adaptive")
+                          if x["attack"] == attack), None)
             if fixed:
                 n = fixed["episodes"]
                 row[repair] = {"episodes": n, "mean": fixed["mean"],

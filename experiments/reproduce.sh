@@ -16,7 +16,9 @@ ATTACKS="fgsm pgd random mad gaussian none"                           # every at
 BEYOND=("$MAIN" "noise=--attack random gaussian --episodes 200" "strong=--attack pgd mad adaptive --episodes 50"
         "project=--attack $ATTACKS --episodes 20 --correct project"
         "predict=--attack $ATTACKS --episodes 20 --correct predict"
-        "noisecal=--attack fgsm pgd random mad gaussian none --episodes 20 --calibration-noise")  # noisy threshold
+        "noisecal=--attack fgsm pgd random mad gaussian none --episodes 20 --calibration-noise"  # noisy threshold
+        "project_adaptive=--attack adaptive --episodes 20 --correct project"   # the repairs against the attack
+        "predict_adaptive=--attack adaptive --episodes 20 --correct predict")  # that evades the detector
 PIECES=("${BEYOND[@]:0:3}" "${BEYOND[5]}")  # a piece removed or added: the detection goals (no repairs)
 sweep() { python experiments/sweep.py --name paper "$@"; }
 tables() { [[ " ${SWEEP_FLAGS} " == *" --dry-run "* ]] || python experiments/aggregate.py results/sweeps/paper "$@"; }

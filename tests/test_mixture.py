@@ -246,13 +246,17 @@ def test_the_detector_table_sets_each_repair_beside_the_same_episodes_unrepaired
     job = tmp_path / "job"
     for label, flags in (("main", ["--attack", "fgsm", "none", "--episodes", "3"]),
                          ("project", ["--attack", "fgsm", "--episodes", "2", "--correct", "project"]),
-                         ("noisecal", ["--attack", "fgsm", "gaussian", "--episodes", "1", "--calibration-noise"])):
+                         ("noisecal", ["--attack", "fgsm", "gaussian", "--episodes", "1", "--calibration-noise"]),
+                         ("strong", ["--attack", "adaptive", "--episodes", "2"]),
+                         ("project_adaptive", ["--attack", "adaptive", "--episodes", "1", "--correct", "project"])):
         subprocess.run([sys.executable, script("eval.py"), trident_checkpoint, *flags, "--calibration-episodes", "1",
                         "--json", str(job / f"eval_{label}.json"), "--no-progress"], check=True, capture_output=True,
                        timeout=300)
     (model,) = detector_table.main(detector_table.Args(jobs=[str(job)], out=str(tmp_path / "table")))["models"]
     main = {r["attack"]: r for r in json.loads((job / "eval_main.json").read_text())["checkpoints"][0]["results"]}
-    fgsm, clean = model["rows"]
+    fgsm, adaptive, clean = model["rows"]
+    strong = json.loads((job / "eval_strong.json").read_text())["checkpoints"][0]["results"][0]
+    assert adaptive["project"]["unrepaired_mean"] == pytest.approx(strong["returns"][0])  # from its own file
     assert (fgsm["attack"], clean["attack"]) == ("fgsm", "none") and fgsm["mean"] == main["fgsm"]["mean"]
     assert fgsm["recall"] == main["fgsm"]["detection"]["calibrated"]["recall"]
     assert fgsm["project"]["unrepaired_mean"] == pytest.approx(np.mean(main["fgsm"]["returns"][:2]))
