@@ -110,6 +110,8 @@ def over_seeds(models):
                                                if "adaptive" in r and "none" in r),
             NOISE_CALIBRATED: {a: over(a, lambda r: r.get(NOISE_CALIBRATED) and r[NOISE_CALIBRATED][
                 "flagged_not_attacked" if a == "gaussian" else "recall"]) for a in GOAL_ATTACKS + ("gaussian",)},
+            "repair_gain": {fix: {a: over(a, lambda r: r.get(fix) and r[fix]["mean"] - r[fix]["unrepaired_mean"])
+                                  for a in ORDER} for fix in REPAIRS},  # on the same episodes
         })
     return out
 
@@ -124,7 +126,7 @@ def summary_markdown(arms):
     def cell(x, fmt, seeds):
         if x is None:
             return "-"
-        text = fmt(x["mean"]) + ("" if x["std"] is None or fmt is pct else f" ± {fmt(x['std'])}")
+        text = fmt(x["mean"]) + ("" if x["std"] is None or fmt is pct else f" ± {x['std']:.0f}")  # returns
         return text + ("" if x["n"] == seeds else f" ({x['n']})")  # fewer seeds than the arm has: say how many
 
     number = lambda v: f"{v:.0f}"  # noqa: E731
@@ -142,6 +144,14 @@ def summary_markdown(arms):
             + [cell(a["flagged"][k], pct, n) for k in ("gaussian", "none")]
             + [f"{cell(a['recall']['adaptive'], pct, n)}, {vs}"]
             + [cell(a[NOISE_CALIBRATED][k], pct, n) for k in GOAL_ATTACKS + ("gaussian",)]) + " |")
+    lines += ["", "Each repair's return minus the return without it on the same episodes, over the seeds:", "",
+              "| arm | repair | " + " | ".join(ORDER) + " |", "|---" * (2 + len(ORDER)) + "|"]
+    for a in arms:
+        for fix in REPAIRS:
+            gains = [a["repair_gain"][fix][k] for k in ORDER]
+            if any(gains):
+                cells = [cell(g, lambda v: f"{v:+.0f}", len(a["seeds"])) for g in gains]
+                lines.append(f"| {arm_title(a['arm'])} | {fix} | " + " | ".join(cells) + " |")
     return "\n".join(lines) + "\n"
 
 

@@ -252,7 +252,8 @@ def test_the_detector_table_sets_each_repair_beside_the_same_episodes_unrepaired
         subprocess.run([sys.executable, script("eval.py"), trident_checkpoint, *flags, "--calibration-episodes", "1",
                         "--json", str(job / f"eval_{label}.json"), "--no-progress"], check=True, capture_output=True,
                        timeout=300)
-    (model,) = detector_table.main(detector_table.Args(jobs=[str(job)], out=str(tmp_path / "table")))["models"]
+    table = detector_table.main(detector_table.Args(jobs=[str(job)], out=str(tmp_path / "table")))
+    (model,), (arm,) = table["models"], table["arms"]
     main = {r["attack"]: r for r in json.loads((job / "eval_main.json").read_text())["checkpoints"][0]["results"]}
     fgsm, adaptive, clean = model["rows"]
     strong = json.loads((job / "eval_strong.json").read_text())["checkpoints"][0]["results"][0]
@@ -264,6 +265,9 @@ def test_the_detector_table_sets_each_repair_beside_the_same_episodes_unrepaired
     assert fgsm["noisecal"]["recall"] == noisy["results"][0]["detection"]["calibrated"]["recall"]
     assert fgsm["noisecal"]["threshold"] == noisy["calibrated_threshold"] and "noisecal" not in clean
     assert 0 < fgsm["project"]["repaired_step_rate"] <= 1 and "project" not in clean
+    gain = arm["repair_gain"]["project"]
+    assert gain["fgsm"]["mean"] == pytest.approx(fgsm["project"]["mean"] - fgsm["project"]["unrepaired_mean"])
+    assert gain["none"] is None and arm["repair_gain"]["predict"]["fgsm"] is None  # not evaluated: no cell
     assert "| job | fgsm | 3 |" in (tmp_path / "table.md").read_text()  # a folder without job.json: its name
 
 
