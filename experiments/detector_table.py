@@ -160,7 +160,7 @@ def markdown(models):
              "noise-calibrated: recall, flagged (episodes) | "
              "project: return (same episodes unrepaired), repaired steps | predict: the same |", "|---" * 10 + "|"]
     for m in models:
-        name = m["arm"].split("__")[0] + ("" if m["seed"] is None else f" seed {m['seed']}")
+        name = arm_title(m["arm"]) + ("" if m["seed"] is None else f" seed {m['seed']}")
         for r in m["rows"]:
             cells = []
             for repair in REPAIRS:
