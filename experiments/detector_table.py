@@ -55,6 +55,9 @@ def table(folder):
     plain = {r["attack"]: r for label in ATTACK_LABELS for r in rows_of(folder, label)}
     if not plain:
         fail(f"{folder}: no eval_main/noise/strong.json")
+    noisy_rows = {x["attack"]: x for x in rows_of(folder, NOISE_CALIBRATED)}  # each file read once
+    repaired = {fix: {x["attack"]: x for x in rows_of(folder, fix) + rows_of(folder, f"{fix}_adaptive")}
+                for fix in REPAIRS}
     out = []
     for attack in [a for a in ORDER if a in plain]:
         r = plain[attack]
@@ -63,14 +66,13 @@ def table(folder):
                "recall": cal and cal["recall"], "flagged_not_attacked": cal and cal["false_positive_rate"],
                "recall_at_logit_0": r["detection"] and r["detection"]["recall"],
                "flagged_not_attacked_at_logit_0": r["detection"] and r["detection"]["false_positive_rate"]}
-        noisy = next((x for x in rows_of(folder, NOISE_CALIBRATED) if x["attack"] == attack), None)
+        noisy = noisy_rows.get(attack)
         if noisy and noisy["detection"]:
             cal = noisy["detection"]["calibrated"]
             row[NOISE_CALIBRATED] = {"episodes": noisy["episodes"], "threshold": cal["threshold"],
                                      "recall": cal["recall"], "flagged_not_attacked": cal["false_positive_rate"]}
         for repair in REPAIRS:
-            fixed = next((x for x in rows_of(folder, repair) + rows_of(folder, f"{repair}_adaptive")
-                          if x["attack"] == attack), None)
+            fixed = repaired[repair].get(attack)
             if fixed:
                 n = fixed["episodes"]
                 row[repair] = {"episodes": n, "mean": fixed["mean"],
@@ -123,23 +125,23 @@ def arm_title(arm):
 
 
 def summary_markdown(arms):
-    def cell(x, fmt, seeds):
+    def cell(x, fmt, seeds, with_std=False):
         if x is None:
             return "-"
-        text = fmt(x["mean"]) + ("" if x["std"] is None or fmt is pct else f" ± {x['std']:.0f}")  # returns
+        text = fmt(x["mean"]) + (f" ± {x['std']:.0f}" if with_std and x["std"] is not None else "")
         return text + ("" if x["n"] == seeds else f" ({x['n']})")  # fewer seeds than the arm has: say how many
 
     number = lambda v: f"{v:.0f}"  # noqa: E731
+    signed_pct = lambda v: f"{100 * v:+.1f}%"  # noqa: E731
     lines = ["| arm | seeds | clean return | FGSM return | recall: fgsm | pgd | random | mad | gaussian flagged | "
              "clean flagged | adaptive: recall, return vs clean | noisy threshold: fgsm | pgd | random | mad | "
              "gaussian flagged |", "|---" * 16 + "|"]
     for a in arms:
         n = len(a["seeds"])
-        vs = a["adaptive_return_vs_clean"]
-        vs = "-" if vs is None else f"{100 * vs['mean']:+.1f}%" + ("" if vs["n"] == n else f" ({vs['n']})")
+        vs = cell(a["adaptive_return_vs_clean"], signed_pct, n)
         lines.append("| " + " | ".join(
             [arm_title(a["arm"]), ", ".join(map(str, a["seeds"]))]
-            + [cell(a["return"][k], number, n) for k in ("none", "fgsm")]
+            + [cell(a["return"][k], number, n, with_std=True) for k in ("none", "fgsm")]
             + [cell(a["recall"][k], pct, n) for k in GOAL_ATTACKS]
             + [cell(a["flagged"][k], pct, n) for k in ("gaussian", "none")]
             + [f"{cell(a['recall']['adaptive'], pct, n)}, {vs}"]
@@ -150,7 +152,7 @@ def summary_markdown(arms):
         for fix in REPAIRS:
             gains = [a["repair_gain"][fix][k] for k in ORDER]
             if any(gains):
-                cells = [cell(g, lambda v: f"{v:+.0f}", len(a["seeds"])) for g in gains]
+                cells = [cell(g, lambda v: f"{v:+.0f}", len(a["seeds"]), with_std=True) for g in gains]
                 lines.append(f"| {arm_title(a['arm'])} | {fix} | " + " | ".join(cells) + " |")
     return "\n".join(lines) + "\n"
 
