@@ -19,7 +19,8 @@ BEYOND=("$MAIN" "noise=--attack random gaussian --episodes 200" "strong=--attack
         "noisecal=--attack fgsm pgd random mad gaussian none --episodes 20 --calibration-noise"  # noisy threshold
         "project_adaptive=--attack adaptive --episodes 20 --correct project"   # the repairs against the attack
         "predict_adaptive=--attack adaptive --episodes 20 --correct predict")  # that evades the detector
-PIECES=("${BEYOND[@]:0:3}" "${BEYOND[5]}")  # a piece removed or added: the detection goals (no repairs)
+PIECES=()                                     # a piece removed or added: the detection goals (no repairs)
+for e in "${BEYOND[@]}"; do case ${e%%=*} in main|noise|strong|noisecal) PIECES+=("$e") ;; esac; done
 sweep() { python experiments/sweep.py --name paper "$@"; }
 tables() { [[ " ${SWEEP_FLAGS} " == *" --dry-run "* ]] || python experiments/aggregate.py results/sweeps/paper "$@"; }
 SWEEP_FLAGS="$*"
