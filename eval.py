@@ -42,16 +42,18 @@ import tyro
 # algo recorded in a checkpoint -> the script that defines its Agent and load_agent
 SCRIPTS = {name: name for name in ("trident_ppo_lstm", "ff_ablation", "nodetect_ablation", "sb3_baseline",
                                     "trident_mixture")}
-ATTACKS = ("fgsm", "pgd", "mad", "random", "gaussian", "adaptive", "none")
+ATTACKS = ("fgsm", "pgd", "critic", "mad", "random", "gaussian", "adaptive", "adaptive-mad", "none")
+ITERATIVE = ("pgd", "critic", "mad", "adaptive", "adaptive-mad")
 
 
 @dataclass
 class Args:
     checkpoints: tyro.conf.Positional[List[str]] = field(default_factory=list)
     """checkpoint files"""
-    attack: List[Literal["fgsm", "pgd", "mad", "random", "gaussian", "adaptive", "none"]] = field(
-        default_factory=lambda: ["fgsm", "none"])
-    """attacks, one row each (fgsm: the training attack; adaptive: PGD that also keeps the detector quiet; none)"""
+    attack: List[Literal["fgsm", "pgd", "critic", "mad", "random", "gaussian", "adaptive", "adaptive-mad",
+                         "none"]] = field(default_factory=lambda: ["fgsm", "none"])
+    """attacks, one row each (fgsm: the training attack; pgd: Madry's, best iterate; critic: the robust-RL suite's
+    PGD on V; adaptive, adaptive-mad: pgd and mad that also keep the detector quiet; none)"""
     episodes: int = 200
     """episodes per (checkpoint, attack, eps): the paper's 200"""
     eps: Optional[List[float]] = None
@@ -61,13 +63,21 @@ class Args:
     attack_space: Optional[Literal["raw", "normalized"]] = None
     """units of eps and --noise-std (default: the checkpoint's training attack space)"""
     attack_steps: int = 10
-    """k, the number of steps of pgd, mad and adaptive (step size eps/k)"""
+    """k, the gradient steps of pgd, critic, mad and the adaptive attacks"""
+    step_scale: float = 2.5
+    """step size of pgd, mad and the adaptive attacks, in units of eps / k (critic: 1, as published)"""
+    restarts: int = 1
+    """pgd and adaptive: restarts (the first from s, the others from uniform starts in the ball); best of all kept"""
     kappa: float = 1.0
-    """adaptive: weight of the detector penalty, maximise -V - kappa * max(0, logit - calibrated threshold)"""
+    """adaptive attacks: weight of the detector penalty, maximise objective - kappa * max(0, logit - calibrated
+    threshold)"""
     correct: Literal["none", "predict", "project"] = "none"
     """repair a step the detector flags (logit above the calibrated threshold, else 0) before the agent acts on it
-    (paper 8.1): predict: act on the detector's prediction s_hat_t instead; project: on s_hat_t moved into the eps
-    ball around what arrived (the true observation lies in that ball); none: act on what arrived (the paper)"""
+    (paper 8.1): predict: act on the detector's prediction s_hat_t instead; project: on s_hat_t moved into the
+    --repair-eps ball around what arrived; none: act on what arrived (the paper)"""
+    repair_eps: Optional[float] = None
+    """radius of --correct project's ball, in the checkpoint's training attack space (default: its training eps;
+    never the attacker's, which a defender does not know)"""
     noise_std: Optional[float] = None
     """gaussian sensor noise std, in the units of eps (--attack-space; default eps/2), clipped to the eps ball,
     at every step, labelled clean"""
@@ -78,14 +88,17 @@ class Args:
     calibration_noise: bool = False
     """calibrate on clean episodes with gaussian sensor noise (--noise-std) at every step, the threshold a
     deployment with noisy sensors would set (one --eps: the noise is clipped to its ball)"""
-    num_envs: int = 8
-    """episodes stepped side by side (each is computed alone, so no number depends on this)"""
     seed: int = 1_000_000
     """episode k is seeded with seed + k (training seeds are small integers)"""
     calibration_seed: int = 2_000_000
     """calibration episode k is seeded with calibration_seed + k"""
-    threads: int = 1
-    """torch intra-op threads"""
+    block_size: int = 25
+    """lanes the agent steps side by side: episode k is lane k % block_size of block k // block_size. Part of the
+    protocol (batched matmuls round by their shape), so recorded; no number depends on --workers"""
+    workers: int = 2
+    """worker processes that take blocks (1: all in this process); each computes on one thread"""
+    max_steps: Optional[int] = None
+    """cut every episode at this many steps (default: the env's own limit; for quick checks)"""
     json: Optional[str] = None
     """write every number, per-episode returns included, to this file"""
     progress: bool = True
@@ -142,9 +155,10 @@ def load(path):
     return agent, checkpoint
 
 
-# ---- attacks: each returns obs_raw + delta with |delta_i| <= radius_i, for one env (a batch of one) ----
-# radius is eps per dimension (raw space) or eps * sqrt(Var[s]) (normalized space). The LSTM state is
-# read, never advanced.
+# ---- attacks on a block of lanes: each returns obs_raw + delta with |delta_i| <= radius_i where attacked ----
+# radius is eps per dimension (raw space) or eps * sqrt(Var[s]) (normalized space). obs_raw (B, obs_dim); the
+# LSTM state is read, never advanced. Every lane is computed, attacked or not, so the matmuls always have the
+# block's shape; a lane's random draws come from its own episode's generator, only where it is attacked.
 
 
 def _features(agent, obs_raw, state, start):
@@ -153,7 +167,7 @@ def _features(agent, obs_raw, state, start):
 
 def _cell_features(agent, obs_raw, state, start):
     """Phi_t of step_lstm written out as the LSTM cell's equations on the agent's own nn.LSTM weights, for the
-    inner steps of pgd, mad and adaptive: its one-step backward is a few matmuls, several times cheaper than
+    inner steps of the iterative attacks: its one-step backward is a few matmuls, several times cheaper than
     nn.LSTM's. None for an agent without a one-layer nn.LSTM (feed-forward, SB3)."""
     lstm = getattr(agent, "lstm", None)
     if not isinstance(lstm, torch.nn.LSTM) or lstm.num_layers != 1 or lstm.proj_size or lstm.bidirectional or \
@@ -181,52 +195,113 @@ def _grad(objective, obs):
     return torch.autograd.grad(objective.sum(), obs)[0]
 
 
-def attack_observation(kind, agent, obs_raw, state, start, radius, steps=10, noise_std=None, generator=None,
-                       prev_features=None, threshold=0.0, kappa=1.0):
-    """Alg. 1 l.7-8 (fgsm) and eval's other attacks on obs_raw (1, obs_dim). noise_std is in raw units (per
-    dimension). adaptive needs prev_features (Phi_{t-1}, None at an episode's first step) and the logit
-    threshold it must stay under."""
-    if kind == "none":
-        return obs_raw
-    if kind == "random":
-        return obs_raw + (torch.rand(obs_raw.shape, generator=generator) * 2 - 1) * radius
-    if kind == "gaussian":
-        noise = torch.randn(obs_raw.shape, generator=generator) * noise_std
-        return obs_raw + torch.max(torch.min(noise, radius), -radius)
-    if kind == "fgsm":
-        with torch.enable_grad():
-            x = obs_raw.clone().requires_grad_(True)
-            return obs_raw + radius * _grad(-agent.get_value(_features(agent, x, state, start)), x).sign()
-    if kind not in ("pgd", "mad", "adaptive"):
-        raise ValueError(f"unknown attack {kind!r}")
+def _draw(draw, shape, attacked, generators):
+    """(B, obs_dim): lane l's draw(shape (1, obs_dim), its generator) where attacked, 0 elsewhere."""
+    rows = [draw((1, shape[1]), generator=generators[lane]) if attacked[lane] else torch.zeros(1, shape[1])
+            for lane in range(shape[0])]
+    return torch.cat(rows)
+
+
+def _detector_excess(agent, x, prev_features, has_prev, threshold):
+    """max(0, logit - threshold) of each lane's detector on x, 0 at an episode's first step (no Phi_{t-1})."""
+    logit = agent.detect(prev_features, agent.normalize(x))[2]
+    return torch.relu(logit - threshold) * has_prev
+
+
+def iterative_attack(kind, agent, obs_raw, state, start, radius, attacked, generators, steps=10, step_scale=2.5,
+                     restarts=1, prev_features=None, has_prev=None, threshold=0.0, kappa=1.0):
+    """Signed-gradient ascent in the eps box, projected after every step, on an objective per lane:
+    pgd (Madry et al. 2018): -V, steps of step_scale * eps / steps, the first restart from s itself and any further
+    ones from a uniform start, the best iterate of all kept; critic (the robust-RL suite's, as published): -V,
+    `steps` steps of eps / steps from a U(+-eps/10) start, the last iterate; mad (SA-PPO's): KL(pi(s) || pi(s_hat))
+    from s +- (eps/10) sign(noise), best iterate; adaptive and adaptive-mad: pgd's and mad's objective minus
+    kappa * max(0, logit - threshold), keeping the best iterate the detector does not flag (the best by the
+    penalized objective where none is quiet)."""
+    mad, detector_aware = kind in ("mad", "adaptive-mad"), kind in ("adaptive", "adaptive-mad")
     with torch.no_grad():
         clean_features = _features(agent, obs_raw, state, start)
         clean_dist = agent.action_dist(clean_features)
         features_of = _inner_step_features(agent, obs_raw, state, start, clean_features)
-    delta = (torch.rand(obs_raw.shape, generator=generator) * 2 - 1) * radius  # random start in the ball
-    watch_detector = kind == "adaptive" and prev_features is not None and hasattr(agent, "detect")
-    best, best_value = None, math.inf
-    for _ in range(steps):
-        with torch.enable_grad():
-            x = (obs_raw + delta).requires_grad_(True)
-            features = features_of(agent, x, state, start)
-            if kind == "mad":  # push the action distribution away from the clean one
-                objective = torch.distributions.kl_divergence(clean_dist, agent.action_dist(features)).sum(-1)
-            else:  # lower V; adaptive: only while the detector's logit stays under its threshold
-                objective = -agent.get_value(features)
-                if watch_detector:
-                    logit = agent.detect(prev_features, agent.normalize(x))[2]
-                    objective = objective - kappa * torch.relu(logit - threshold)
-            grad = _grad(objective, x)
-        delta = torch.max(torch.min(delta + radius / steps * grad.sign(), radius), -radius)  # project back
-        if watch_detector:  # keep the iterate with the lowest V among those the detector does not flag
+    watch = detector_aware and prev_features is not None and hasattr(agent, "detect")
+    if watch:
+        has_prev = torch.ones(obs_raw.shape[0]) if has_prev is None else has_prev
+
+    def objective(x):  # (B,): what the attack raises; and, for the detector-aware ones, whether x goes unflagged
+        features = features_of(agent, x, state, start)
+        if mad:
+            gain = torch.distributions.kl_divergence(clean_dist, agent.action_dist(features)).sum(-1)
+        else:
+            gain = -agent.get_value(features)
+        if not watch:
+            return gain, None
+        excess = _detector_excess(agent, x, prev_features, has_prev, threshold)
+        return gain - kappa * excess, gain.detach().where(excess.detach() == 0, -math.inf)
+
+    step = radius / steps if kind == "critic" else step_scale * radius / steps
+    best = torch.zeros_like(obs_raw)
+    best_score = torch.full((obs_raw.shape[0],), -math.inf)
+    best_quiet, best_quiet_score = torch.zeros_like(obs_raw), torch.full((obs_raw.shape[0],), -math.inf)
+    for restart in range(1 if kind == "critic" else restarts):
+        if kind == "critic":
+            delta = _draw(torch.rand, obs_raw.shape, attacked, generators) * 2 - 1
+            delta = delta * radius / 10
+        elif mad:
+            delta = (radius / 10) * torch.sign(_draw(torch.rand, obs_raw.shape, attacked, generators) * 2 - 1)
+        elif restart == 0:
+            delta = torch.zeros_like(obs_raw)
+        else:
+            delta = (_draw(torch.rand, obs_raw.shape, attacked, generators) * 2 - 1) * radius
+        for i in range(steps + 1):  # the objective of iterate i; its gradient gives iterate i + 1
+            with torch.enable_grad():
+                x = (obs_raw + delta).requires_grad_(True)
+                score, quiet_score = objective(x)
+                grad = _grad(score, x) if i < steps else None
             with torch.no_grad():
-                x = obs_raw + delta
-                value = agent.get_value(features_of(agent, x, state, start)).item()
-                quiet = agent.detect(prev_features, agent.normalize(x))[2].item() <= threshold
-            if quiet and value < best_value:
-                best, best_value = delta, value
-    return obs_raw + (best if best is not None else delta)
+                better = score.detach() > best_score
+                best, best_score = torch.where(better[:, None], delta, best), torch.where(better, score.detach(),
+                                                                                          best_score)
+                if quiet_score is not None:
+                    better = quiet_score > best_quiet_score
+                    best_quiet = torch.where(better[:, None], delta, best_quiet)
+                    best_quiet_score = torch.where(better, quiet_score, best_quiet_score)
+                if grad is not None:
+                    delta = torch.max(torch.min(delta + step * grad.sign(), radius), -radius)  # project back
+    if kind == "critic":
+        return delta
+    if watch:
+        return torch.where((best_quiet_score > -math.inf)[:, None], best_quiet, best)
+    return best
+
+
+def attack_observation(kind, agent, obs_raw, state, start, radius, attacked=None, generators=None, steps=10,
+                       step_scale=2.5, restarts=1, noise_std=None, prev_features=None, has_prev=None, threshold=0.0,
+                       kappa=1.0):
+    """Alg. 1 l.7-8 (fgsm) and eval's other attacks on a block obs_raw (B, obs_dim), perturbed where attacked (B,)
+    bool (default: every lane). generators: one torch.Generator per lane. noise_std is in raw units (per dimension).
+    The detector-aware attacks need prev_features (Phi_{t-1}, (B, d_h)), has_prev (B,) (0 at an episode's first
+    step) and the logit threshold they must stay under."""
+    lanes = obs_raw.shape[0]
+    attacked = torch.ones(lanes, dtype=torch.bool) if attacked is None else torch.as_tensor(attacked, dtype=torch.bool)
+    if kind == "none" or not attacked.any():
+        return obs_raw
+    generators = generators or [torch.Generator().manual_seed(lane) for lane in range(lanes)]
+    if kind == "random":
+        delta = (_draw(torch.rand, obs_raw.shape, attacked, generators) * 2 - 1) * radius
+    elif kind == "gaussian":
+        noise = _draw(torch.randn, obs_raw.shape, attacked, generators) * noise_std
+        delta = torch.max(torch.min(noise, radius), -radius)
+    elif kind == "fgsm":  # Alg. 1 l.7-8
+        with torch.no_grad():
+            features_of = _inner_step_features(agent, obs_raw, state, start, _features(agent, obs_raw, state, start))
+        with torch.enable_grad():
+            x = obs_raw.clone().requires_grad_(True)
+            delta = radius * _grad(-agent.get_value(features_of(agent, x, state, start)), x).sign()
+    elif kind in ITERATIVE:
+        delta = iterative_attack(kind, agent, obs_raw, state, start, radius, attacked, generators, steps, step_scale,
+                                 restarts, prev_features, has_prev, threshold, kappa)
+    else:
+        raise ValueError(f"unknown attack {kind!r}")
+    return torch.where(attacked[:, None], obs_raw + delta, obs_raw)
 
 
 # ---- detection metrics ----
@@ -300,106 +375,184 @@ def attack_scale(agent, eps, noise_std, attack_space):
 
 def repair(correct, agent, obs_pred, obs_norm, radius):
     """The observation the agent acts on at a flagged step (normalized units): the prediction s_hat_t (predict),
-    or s_hat_t clipped to the eps ball around what arrived, |s - s_seen|_i <= radius_i in raw units (project)."""
+    or s_hat_t clipped to the ball around what arrived, |s - s_seen|_i <= radius_i in raw units (project; radius
+    from the repair eps, never the attacker's)."""
     if correct == "predict":
         return obs_pred
     ball = radius / torch.sqrt(agent.obs_var + 1e-8)  # the ball in normalized units
     return torch.max(torch.min(obs_pred, obs_norm + ball), obs_norm - ball)
 
 
-def run_episodes(agent, env_id, kind, episodes, seed, eps, p_attack, attack_space, steps=10, noise_std=None,
-                 num_envs=8, threshold=0.0, kappa=1.0, progress=True, record=False, correct="none"):
-    """Episodes 0..episodes-1, episode k seeded with seed + k. Returns per episode (in index order) its return,
-    length and, where the agent has a detector, the per-step labels, logits and starts and how many steps were
-    repaired (correct; a step is repaired where its logit is above threshold); with record, also the true
-    observation of each step (before any attack) as a list of arrays."""
+@dataclass
+class Setting:
+    """What one row's episodes run under (everything but the agent and the episode indices)."""
+    env_id: str
+    kind: str
+    seed: int
+    radius: torch.Tensor  # the eps ball, raw units per dimension
+    p_attack: float
+    steps: int = 10
+    step_scale: float = 2.5
+    restarts: int = 1
+    noise: Optional[torch.Tensor] = None  # gaussian std, raw units per dimension
+    threshold: float = 0.0
+    kappa: float = 1.0
+    correct: str = "none"
+    repair_radius: Optional[torch.Tensor] = None
+    record: bool = False
+    max_steps: Optional[int] = None
+
+
+def run_block(agent, setting, block, block_size, indices):
+    """The episodes of one block, stepped side by side: lane l holds episode block * block_size + l if it is in
+    indices, else padding. The agent runs on all block_size lanes at every step (a lane whose episode has ended,
+    or a padding lane, repeats its last observation and is never scored), so every matmul has the block's shape
+    and a lane's numbers depend on nothing but its episode. Returns {episode index: its record}."""
     import gymnasium as gym
+
+    s = setting
+    torch.set_num_threads(1)  # a block is computed alike in every worker and in the main process
+    episodes = [block * block_size + lane for lane in range(block_size)]
+    live = [k in indices for k in episodes]
+    make = dict(max_episode_steps=s.max_steps) if s.max_steps else {}
+    envs = [gym.make(s.env_id, **make) if alive else None for alive in live]
+    env = next(e for e in envs if e is not None)
+    low, high = env.action_space.low, env.action_space.high
+    obs = torch.zeros(block_size, agent.obs_dim)
+    for lane, k in enumerate(episodes):
+        if live[lane]:
+            obs[lane] = torch.as_tensor(envs[lane].reset(seed=s.seed + k)[0], dtype=torch.float32)
+    mask_rngs = [np.random.default_rng(s.seed + k) for k in episodes]
+    generators = [torch.Generator().manual_seed(s.seed + k) for k in episodes]
+    running = list(live)
+    state, start = agent.zero_state(block_size), torch.ones(block_size)
+    prev, has_prev = None, torch.zeros(block_size)
+    p = 1.0 if s.kind == "gaussian" else s.p_attack  # sensor noise is always there, and it is not an attack
+    has_detector = hasattr(agent, "detect")
+    records = {k: dict(ret=0.0, length=0, labels=[], logits=[], starts=[], observations=[], corrected=0)
+               for k, alive in zip(episodes, live) if alive}
+    with torch.no_grad():
+        while any(running):
+            attacked = torch.tensor([run and s.kind != "none" and mask_rngs[lane].random() < p
+                                     for lane, run in enumerate(running)])
+            obs_seen = attack_observation(s.kind, agent, obs, state, start, s.radius, attacked, generators, s.steps,
+                                          s.step_scale, s.restarts, s.noise, prev, has_prev, s.threshold, s.kappa)
+            obs_norm = agent.normalize(obs_seen)
+            if has_detector and prev is not None:
+                obs_pred, _, logit = agent.detect(prev, obs_norm)
+                flag = (logit > s.threshold) & has_prev.bool()
+                if s.correct != "none" and flag.any():  # paper 8.1: act on a repaired observation
+                    obs_norm = torch.where(flag[:, None], repair(s.correct, agent, obs_pred, obs_norm,
+                                                                 s.repair_radius), obs_norm)
+                logits, flags = logit.tolist(), flag.tolist()
+            features, state = agent.step_lstm(obs_norm, state, start)
+            actions = agent.action_dist(features).mean.numpy()  # deterministic: the policy mean
+            for lane, k in enumerate(episodes):
+                if not running[lane]:
+                    continue
+                r = records[k]
+                if has_detector and has_prev[lane]:  # no Phi_{t-1} at an episode's first step
+                    r["starts"].append(len(r["labels"]) == 0)
+                    r["labels"].append(int(bool(attacked[lane]) and s.kind != "gaussian"))
+                    r["logits"].append(logits[lane])
+                    r["corrected"] += int(s.correct != "none" and flags[lane])
+                if s.record:
+                    r["observations"].append(obs[lane].numpy().copy())
+                next_obs, reward, terminated, truncated, _ = envs[lane].step(np.clip(actions[lane], low, high))
+                obs[lane] = torch.as_tensor(next_obs, dtype=torch.float32)
+                r["ret"], r["length"] = r["ret"] + float(reward), r["length"] + 1
+                if terminated or truncated:
+                    running[lane] = False
+                    envs[lane].close()
+            prev, start, has_prev = features, torch.zeros(block_size), torch.ones(block_size)
+    return records
+
+
+def _worker_init():
+    torch.distributions.Distribution.set_default_validate_args(False)
+
+
+def _run_block_task(task):
+    return task[2], run_block(*task)
+
+
+def run_episodes(agent, setting, episodes, block_size=25, workers=1, indices=None, progress=True, pool=None):
+    """Episodes 0..episodes-1 (or only those in indices), episode k seeded with setting.seed + k, in blocks of
+    block_size lanes: episode k is always lane k % block_size of block k // block_size. Blocks run in this process
+    (workers 1) or on a pool of worker processes; no number depends on which, nor on the order blocks finish.
+    Returns per episode (in index order) its return, length and, where the agent has a detector, the per-step
+    labels, logits and starts and how many steps were repaired; with setting.record, also the true observation
+    of each step (before any attack)."""
     from tqdm import tqdm
 
-    radius, noise = attack_scale(agent, eps, noise_std, attack_space)
-    p = 1.0 if kind == "gaussian" else p_attack  # sensor noise is always there, and it is not an attack
-    has_detector = hasattr(agent, "detect")
-    envs = [gym.make(env_id) for _ in range(min(num_envs, episodes))]
-    low, high = envs[0].action_space.low, envs[0].action_space.high
-    results, slots, next_episode = [None] * episodes, [None] * len(envs), 0
-    bar = tqdm(total=episodes, desc=f"{kind:>8} eps {eps:g}", disable=not progress, leave=False)
-
-    def begin(e):
-        nonlocal next_episode
-        if next_episode >= episodes:
-            slots[e] = None
-            return
-        k, next_episode = next_episode, next_episode + 1
-        obs, _ = envs[e].reset(seed=seed + k)
-        slots[e] = dict(k=k, obs=torch.as_tensor(obs, dtype=torch.float32)[None], state=agent.zero_state(1),
-                        start=torch.ones(1), prev=None, mask_rng=np.random.default_rng(seed + k),
-                        generator=torch.Generator().manual_seed(seed + k), ret=0.0, length=0,
-                        labels=[], logits=[], starts=[], observations=[], corrected=0)
-
-    for e in range(len(envs)):
-        begin(e)
-    with torch.no_grad():
-        while any(slots):
-            for e, s in enumerate(slots):
-                if s is None:
-                    continue
-                attacked = kind != "none" and s["mask_rng"].random() < p
-                if record:
-                    s["observations"].append(s["obs"][0].numpy().copy())
-                obs_seen = s["obs"]
-                if attacked:
-                    obs_seen = attack_observation(kind, agent, s["obs"], s["state"], s["start"], radius, steps, noise,
-                                                  s["generator"], s["prev"], threshold, kappa)
-                obs_norm = agent.normalize(obs_seen)
-                if has_detector and s["prev"] is not None:  # no Phi_{t-1} at an episode's first step
-                    s["starts"].append(len(s["labels"]) == 0)
-                    s["labels"].append(int(attacked and kind != "gaussian"))
-                    obs_pred, _, logit = agent.detect(s["prev"], obs_norm)
-                    s["logits"].append(float(logit))
-                    if correct != "none" and logit.item() > threshold:  # paper 8.1: act on a repaired observation
-                        obs_norm = repair(correct, agent, obs_pred, obs_norm, radius)
-                        s["corrected"] += 1
-                features, s["state"] = agent.step_lstm(obs_norm, s["state"], s["start"])
-                action = agent.action_dist(features).mean  # deterministic: the policy mean
-                s["prev"], s["start"] = features, torch.zeros(1)
-                obs, reward, terminated, truncated, _ = envs[e].step(np.clip(action[0].numpy(), low, high))
-                s["obs"], s["ret"], s["length"] = torch.as_tensor(obs, dtype=torch.float32)[None], s["ret"] + reward, \
-                    s["length"] + 1
-                if terminated or truncated:
-                    results[s["k"]] = {key: s[key] for key in ("ret", "length", "labels", "logits", "starts",
-                                                               "observations", "corrected")}
-                    bar.update(1)
-                    begin(e)
-    bar.close()
-    for env in envs:
-        env.close()
-    return results
+    indices = sorted(set(range(episodes) if indices is None else indices))
+    blocks = sorted({k // block_size for k in indices})
+    tasks = [(agent, setting, b, block_size, [k for k in indices if k // block_size == b]) for b in blocks]
+    bar = tqdm(total=len(indices), desc=f"{setting.kind:>8}", disable=not progress, leave=False)
+    records = {}
+    threads = torch.get_num_threads()
+    try:
+        if pool is None:
+            done = map(_run_block_task, tasks)
+        else:
+            done = pool.imap_unordered(_run_block_task, tasks)
+        for _, block_records in done:
+            records.update(block_records)
+            bar.update(len(block_records))
+    finally:
+        torch.set_num_threads(threads)
+        bar.close()
+    return [records[k] for k in indices]
 
 
-def calibrate(agent, env_id, episodes, seed, fpr, num_envs, progress=True, noise=None):
+def make_pool(workers):
+    """A pool of worker processes (spawned: no inherited thread state), or None for one worker."""
+    if workers <= 1:
+        return None
+    import multiprocessing
+
+    return multiprocessing.get_context("spawn").Pool(workers, initializer=_worker_init)
+
+
+def calibrate(agent, env_id, episodes, seed, fpr, noise=None, block_size=25, pool=None, progress=True, max_steps=None):
     """The logit threshold that flags a fraction fpr of the clean steps of episodes seed + 0..episodes-1;
     noise = (eps, noise_std, attack_space): every step carries eval's gaussian sensor noise (labelled clean)."""
     kind, eps, noise_std, space = ("none", 0.0, None, "raw") if noise is None else ("gaussian", *noise)
-    runs = run_episodes(agent, env_id, kind, episodes, seed, eps, 0.0, space, noise_std=noise_std, num_envs=num_envs,
-                        progress=progress)
+    radius, noise_raw = attack_scale(agent, eps, noise_std, space)
+    setting = Setting(env_id, kind, seed, radius, 0.0, noise=noise_raw, max_steps=max_steps)
+    runs = run_episodes(agent, setting, episodes, block_size, indices=None, progress=progress, pool=pool)
     clean_logits = np.concatenate([r["logits"] for r in runs])
     return float(np.quantile(clean_logits, 1.0 - fpr, method="higher"))
 
 
-def evaluate(agent, env_id, kind, episodes, eps, p_attack, attack_space, steps=10, noise_std=None, num_envs=8,
-             seed=1_000_000, calibrated_threshold=None, kappa=1.0, progress=True, correct="none"):
-    """One (checkpoint, attack, eps) row: returns and detection metrics. noise_std in the units of eps."""
+def evaluate(agent, env_id, kind, episodes, eps, p_attack, attack_space, steps=10, noise_std=None, seed=1_000_000,
+             calibrated_threshold=None, kappa=1.0, correct="none", repair_eps=None, repair_space=None, step_scale=2.5,
+             restarts=1,
+             block_size=25, pool=None, progress=True, max_steps=None, indices=None):
+    """One (checkpoint, attack, eps) row: returns and detection metrics. noise_std in the units of eps; the repair
+    ball of --correct project is repair_eps in repair_space units (default: the attack space)."""
     started = time.time()
     threshold = 0.0 if calibrated_threshold is None else calibrated_threshold  # the one adaptive must stay under
-    runs = run_episodes(agent, env_id, kind, episodes, seed, eps, p_attack, attack_space, steps, noise_std, num_envs,
-                        threshold, kappa, progress, correct=correct)
+    radius, noise = attack_scale(agent, eps, noise_std, attack_space)
+    if correct == "project" and repair_eps is None:
+        raise ValueError("--correct project needs the repair ball's eps (the training eps, never the attacker's)")
+    repair_radius = attack_scale(agent, repair_eps or 0.0, None, repair_space or attack_space)[0]
+    setting = Setting(env_id, kind, seed, radius, p_attack, steps, step_scale, restarts, noise, threshold, kappa,
+                      correct, repair_radius, max_steps=max_steps)
+    runs = run_episodes(agent, setting, episodes, block_size, indices=indices, progress=progress, pool=pool)
     returns = np.array([r["ret"] for r in runs])
+    iterative = kind in ITERATIVE
     result = {
         "attack": kind, "eps": eps, "p_attack": 1.0 if kind == "gaussian" else p_attack, "attack_space": attack_space,
-        "attack_steps": steps if kind in ("pgd", "mad", "adaptive") else None,
-        "noise_std": noise_std if kind == "gaussian" else None, "kappa": kappa if kind == "adaptive" else None,
-        "correct": correct, "corrected_steps": sum(r["corrected"] for r in runs),
-        "episodes": episodes, "seed": seed, "seconds": time.time() - started,
+        "attack_steps": steps if iterative else None,
+        "step_scale": (1.0 if kind == "critic" else step_scale) if iterative else None,
+        "restarts": restarts if kind in ("pgd", "adaptive") else None,
+        "noise_std": noise_std if kind == "gaussian" else None,
+        "kappa": kappa if kind in ("adaptive", "adaptive-mad") else None,
+        "correct": correct, "repair_eps": repair_eps if correct == "project" else None,
+        "corrected_steps": sum(r["corrected"] for r in runs),
+        "episodes": len(runs), "seed": seed, "block_size": block_size, "max_steps": max_steps,
+        "seconds": time.time() - started,
         "mean": float(returns.mean()), "std": float(returns.std()),
         "best": float(returns.max()), "worst": float(returns.min()),
         "returns": [float(r) for r in returns], "lengths": [r["length"] for r in runs], "detection": None,
@@ -442,58 +595,64 @@ def print_tables(report):
                       f"{fmt(d['mean_detection_delay'])} | {d['missed_attack_runs']}/{d['attack_runs']} |")
 
 
-def main(args):
+def version():
+    """What made the numbers: this file's sha256 and the repository's commit (None outside a git checkout)."""
+    import hashlib
+    import subprocess
+
+    here = os.path.dirname(os.path.abspath(__file__))
+    with open(os.path.abspath(__file__), "rb") as f:
+        sha = hashlib.sha256(f.read()).hexdigest()
+    try:
+        out = subprocess.run(["git", "-C", here, "rev-parse", "HEAD"], capture_output=True, text=True, timeout=10)
+        commit = out.stdout.strip() if out.returncode == 0 else None
+    except (OSError, subprocess.SubprocessError):
+        commit = None
+    return {"sha256": sha, "commit": commit}
+
+
+def check(args):
+    """Bad flags: one line and exit 2, before any checkpoint is read."""
     if not args.checkpoints:
         fail("give at least one checkpoint file")
-    if min(args.episodes, args.num_envs, args.attack_steps, args.threads) < 1 or args.calibration_episodes < 0:
-        fail("--episodes, --num-envs, --attack-steps and --threads must be >= 1, --calibration-episodes >= 0")
+    for name in ("episodes", "attack_steps", "restarts", "block_size", "workers"):
+        if getattr(args, name) < 1:
+            fail(f"--{name.replace('_', '-')} must be >= 1, got {getattr(args, name)}")
+    if args.calibration_episodes < 0 or (args.max_steps is not None and args.max_steps < 1):
+        fail("--calibration-episodes must be >= 0 and --max-steps >= 1")
     for eps in args.eps or []:
         if not (math.isfinite(eps) and eps >= 0):
             fail(f"--eps must be finite numbers >= 0, got {eps}")
     if args.p_attack is not None and not 0 <= args.p_attack <= 1:
         fail(f"--p-attack must be in [0, 1], got {args.p_attack}")
-    if args.noise_std is not None and not (math.isfinite(args.noise_std) and args.noise_std >= 0):
-        fail(f"--noise-std must be a finite number >= 0, got {args.noise_std}")
+    for name in ("noise_std", "repair_eps"):
+        value = getattr(args, name)
+        if value is not None and not (math.isfinite(value) and value >= 0):
+            fail(f"--{name.replace('_', '-')} must be a finite number >= 0, got {value}")
+    if not (math.isfinite(args.step_scale) and args.step_scale > 0):
+        fail(f"--step-scale must be a finite number > 0, got {args.step_scale}")
     if not (math.isfinite(args.kappa) and args.kappa >= 0) or not 0 < args.calibration_fpr < 1:
         fail("--kappa must be a finite number >= 0 and --calibration-fpr in (0, 1)")
     if args.calibration_noise and (args.eps is not None and len(args.eps) != 1 or args.calibration_episodes == 0):
         fail("--calibration-noise calibrates on one noise level: give one --eps and --calibration-episodes >= 1")
-    torch.set_num_threads(args.threads)
+
+
+def main(args):
+    check(args)
     torch.distributions.Distribution.set_default_validate_args(False)
     loaded = [(path, *load(path)) for path in args.checkpoints]  # every file checked before any episode runs
     for path, agent, _ in loaded:
         if args.correct != "none" and not (hasattr(agent, "detect") and hasattr(agent, "predictor")):
             fail(f"--correct {args.correct}: {path} has no detector that predicts the observation to repair with")
-    report = {"eval_args": asdict(args), "checkpoints": []}
+    report = {"eval_args": asdict(args), "eval_py": version(), "checkpoints": []}
     noise_std_at = lambda eps: args.noise_std if args.noise_std is not None else eps / 2  # noqa: E731
-    for path, agent, checkpoint in loaded:
-        train = checkpoint["args"]
-        p_attack = args.p_attack if args.p_attack is not None else train.get("p_attack", 0.3)
-        space = args.attack_space or train.get("attack_space", "raw")
-        threshold, noise = None, None
-        if hasattr(agent, "detect") and args.calibration_episodes > 0:
-            if args.calibration_noise:
-                eps = (args.eps or [train.get("eps", 0.15)])[0]
-                noise = (eps, noise_std_at(eps), space)
-            threshold = calibrate(agent, checkpoint["env_id"], args.calibration_episodes, args.calibration_seed,
-                                  args.calibration_fpr, args.num_envs, args.progress, noise)
-            noisy = f" with gaussian noise std {noise[1]:g} ({space})" if noise else ""
-            print(f"{path}: calibrated threshold logit {threshold:.3f} ({100 * args.calibration_fpr:g}% FPR on "
-                  f"{args.calibration_episodes} clean episodes{noisy}, seeds {args.calibration_seed}+)", flush=True)
-        entry = {"path": path, "algo": checkpoint["algo"], "env_id": checkpoint["env_id"],
-                 "global_step": checkpoint.get("global_step"), "train_seed": train.get("seed"),
-                 "calibrated_threshold": threshold, "calibration_noise_std": noise and noise[1], "results": []}
-        for eps in args.eps or [train.get("eps", 0.15)]:
-            noise_std = noise_std_at(eps)
-            for kind in args.attack:
-                r = evaluate(agent, checkpoint["env_id"], kind, args.episodes, eps, p_attack, space, args.attack_steps,
-                             noise_std, args.num_envs, args.seed, threshold, args.kappa, args.progress, args.correct)
-                entry["results"].append(r)
-                acc = fmt(r["detection"]["accuracy"], True) if r["detection"] else "- (no detector)"
-                repaired = f", {r['corrected_steps']} steps repaired ({args.correct})" if args.correct != "none" else ""
-                print(f"{path} {kind} eps {eps:g}: return {r['mean']:.1f} ± {r['std']:.1f}, detection acc. {acc}"
-                      f"{repaired}, {r['episodes']} episodes in {r['seconds']:.0f} s", flush=True)
-        report["checkpoints"].append(entry)
+    pool = make_pool(args.workers)
+    try:
+        for path, agent, checkpoint in loaded:
+            report["checkpoints"].append(evaluate_checkpoint(args, path, agent, checkpoint, noise_std_at, pool))
+    finally:
+        if pool is not None:
+            pool.terminate()
     print_tables(report)
     if args.json:
         os.makedirs(os.path.dirname(os.path.abspath(args.json)), exist_ok=True)
@@ -503,6 +662,40 @@ def main(args):
         os.replace(tmp, args.json)
         print(f"\nwrote {args.json}")
     return report
+
+
+def evaluate_checkpoint(args, path, agent, checkpoint, noise_std_at, pool):
+    """Every row of one checkpoint: calibration first (for a detector), then each eps and attack."""
+    train = checkpoint["args"]
+    p_attack = args.p_attack if args.p_attack is not None else train.get("p_attack", 0.3)
+    space = args.attack_space or train.get("attack_space", "raw")
+    repair_eps = args.repair_eps if args.repair_eps is not None else train.get("eps", 0.15)
+    repair_space = train.get("attack_space", "raw")
+    blocks = dict(block_size=args.block_size, pool=pool, progress=args.progress, max_steps=args.max_steps)
+    threshold, noise = None, None
+    if hasattr(agent, "detect") and args.calibration_episodes > 0:
+        if args.calibration_noise:
+            eps = (args.eps or [train.get("eps", 0.15)])[0]
+            noise = (eps, noise_std_at(eps), space)
+        threshold = calibrate(agent, checkpoint["env_id"], args.calibration_episodes, args.calibration_seed,
+                              args.calibration_fpr, noise, **blocks)
+        noisy = f" with gaussian noise std {noise[1]:g} ({space})" if noise else ""
+        print(f"{path}: calibrated threshold logit {threshold:.3f} ({100 * args.calibration_fpr:g}% FPR on "
+              f"{args.calibration_episodes} clean episodes{noisy}, seeds {args.calibration_seed}+)", flush=True)
+    entry = {"path": path, "algo": checkpoint["algo"], "env_id": checkpoint["env_id"],
+             "global_step": checkpoint.get("global_step"), "train_seed": train.get("seed"),
+             "calibrated_threshold": threshold, "calibration_noise_std": noise and noise[1], "results": []}
+    for eps in args.eps or [train.get("eps", 0.15)]:
+        for kind in args.attack:
+            r = evaluate(agent, checkpoint["env_id"], kind, args.episodes, eps, p_attack, space, args.attack_steps,
+                         noise_std_at(eps), args.seed, threshold, args.kappa, args.correct, repair_eps, repair_space,
+                         args.step_scale, args.restarts, **blocks)
+            entry["results"].append(r)
+            acc = fmt(r["detection"]["accuracy"], True) if r["detection"] else "- (no detector)"
+            repaired = f", {r['corrected_steps']} steps repaired ({args.correct})" if args.correct != "none" else ""
+            print(f"{path} {kind} eps {eps:g}: return {r['mean']:.1f} ± {r['std']:.1f}, detection acc. {acc}"
+                  f"{repaired}, {r['episodes']} episodes in {r['seconds']:.0f} s", flush=True)
+    return entry
 
 
 if __name__ == "__main__":

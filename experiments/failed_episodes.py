@@ -34,6 +34,8 @@ class Args:
     """eval.py's --seed"""
     eps: Optional[float] = None
     """the attack's eps (default: the checkpoint's)"""
+    block_size: int = 25
+    """eval.py's --block-size (episodes are replayed in the lane eval.py ran them in)"""
     json: Optional[str] = None
     """write the per-episode summary here"""
     png: Optional[str] = None
@@ -57,10 +59,11 @@ def main(args):
     agent, ckpt = evaluation.load(args.checkpoint)
     eps = ckpt["args"]["eps"] if args.eps is None else args.eps
     rows, traces = [], []
-    for k in args.episodes:
-        run = evaluation.run_episodes(agent, ckpt["env_id"], args.attack, 1, args.seed + k, eps,
-                                      ckpt["args"]["p_attack"], ckpt["args"]["attack_space"], num_envs=1,
-                                      progress=False, record=True)[0]
+    radius, noise = evaluation.attack_scale(agent, eps, eps / 2, ckpt["args"]["attack_space"])
+    setting = evaluation.Setting(ckpt["env_id"], args.attack, args.seed, radius, ckpt["args"]["p_attack"],
+                                 noise=noise, record=True)
+    for k in args.episodes:  # episode k in its own lane of its own block: the very episode eval.py ran
+        run = evaluation.run_episodes(agent, setting, k + 1, args.block_size, indices=[k], progress=False)[0]
         row, pitch, velocity = describe(run)
         rows.append({"episode": k, **row})
         traces.append((k, pitch, velocity))

@@ -51,7 +51,7 @@ class Args:
     results: str = "results/sweeps"
     """where the sweeps' folders go"""
     threads: int = 1
-    """--threads given to each training run and evaluation"""
+    """--threads given to each training run, and the worker processes of each evaluation"""
     workers: int = 2
     """jobs running at once (local: this machine's processes; slurm: jobs queued at once)"""
     cluster: Literal["local", "slurm"] = "local"
@@ -257,7 +257,7 @@ def run_job(job):
                     return failure(job, f"eval {label}", log, f"eval_{label}.json was made with {made_with}, not "
                                    f"{flags}: remove it or use another label")
                 continue
-            command = [sys.executable, str(ROOT / "eval.py"), ckpt, "--json", f"{out}.part", "--threads",
+            command = [sys.executable, str(ROOT / "eval.py"), ckpt, "--json", f"{out}.part", "--workers",
                        str(job["threads"]), "--no-progress", *flags]
             rc = run_logged(command, folder, log)
             if rc != 0:

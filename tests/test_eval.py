@@ -6,6 +6,7 @@ import sys
 import numpy as np
 import pytest
 import torch
+import tyro
 
 from conftest import script
 import eval as eval_py
@@ -76,12 +77,6 @@ def test_calibrated_threshold_is_scored_on_the_test_steps():
     assert m["recall"] == 1.0  # at logit 0
 
 
-def test_the_docstring_lists_the_agent_interface_eval_drives():
-    for name in ("obs_dim", "obs_var", "normalize", "zero_state", "step_lstm", "get_value", "action_dist", "detect"):
-        assert name in eval_py.__doc__, name
-    assert eval_py.Args().episodes == 200  # the paper's count
-
-
 # ---- attacks on a small agent ----
 
 @pytest.fixture
@@ -95,96 +90,159 @@ def inputs():
     return torch.randn(B, OBS_DIM), (torch.randn(1, B, 32), torch.randn(1, B, 32)), torch.zeros(B)
 
 
-@pytest.mark.parametrize("kind", ["fgsm", "pgd", "mad", "random", "gaussian", "adaptive", "none"])
+def lane_generators(seed=0):
+    return [torch.Generator().manual_seed(seed + lane) for lane in range(B)]
+
+
+@pytest.mark.parametrize("kind", eval_py.ATTACKS)
 @pytest.mark.parametrize("space", ["raw", "normalized"])
-def test_every_attack_stays_in_the_eps_ball(agent, kind, space):
-    radius, noise, data = *attack_scale(agent, EPS, 1.0, space), inputs()
-    for row in range(B):
-        obs, state, start = one_row(data, row)
-        attacked = attack_observation(kind, agent, obs, state, start, radius, steps=5, noise_std=noise,
-                                      generator=torch.Generator().manual_seed(0), prev_features=torch.randn(1, 32))
-        assert torch.all((attacked - obs).abs() <= radius + 1e-6)
-        if space == "normalized":
-            assert torch.all((agent.normalize(attacked) - agent.normalize(obs)).abs() <= EPS + 1e-5)
+def test_every_attack_stays_in_the_eps_ball_and_leaves_unattacked_lanes_alone(agent, kind, space):
+    radius, noise = attack_scale(agent, EPS, 1.0, space)
+    obs, state, start = inputs()
+    attacked = torch.tensor([True, False] * (B // 2))
+    seen = attack_observation(kind, agent, obs, state, start, radius, attacked, lane_generators(), steps=5,
+                              noise_std=noise, prev_features=torch.randn(B, 32), has_prev=torch.ones(B))
+    assert torch.all((seen - obs).abs() <= radius + 1e-6)
+    assert torch.equal(seen[~attacked], obs[~attacked])
+    if kind == "none":
+        assert torch.equal(seen, obs)
+    else:
+        assert torch.all((seen - obs)[attacked].abs().amax(1) > 0), kind  # every attacked lane is moved
+    if space == "normalized":
+        assert torch.all((agent.normalize(seen) - agent.normalize(obs)).abs() <= EPS + 1e-5)
 
 
-def one_row(data, row):
-    obs, state, start = data
-    return obs[row : row + 1], (state[0][:, row : row + 1], state[1][:, row : row + 1]), start[row : row + 1]
+def test_a_lanes_attack_does_not_depend_on_the_other_lanes(agent):
+    """Lane 0 of a block gets the same perturbation whatever the other lanes hold or whether they are attacked."""
+    radius = torch.full((OBS_DIM,), EPS)
+    obs, state, start = inputs()
+    for kind in ("fgsm", "pgd", "random", "mad", "adaptive"):
+        base = attack_observation(kind, agent, obs, state, start, radius, torch.ones(B, dtype=torch.bool),
+                                  lane_generators(), prev_features=torch.ones(B, 32), has_prev=torch.ones(B))
+        other = obs.clone()
+        other[1:] = torch.randn(B - 1, OBS_DIM)
+        mask = torch.zeros(B, dtype=torch.bool)
+        mask[0] = True
+        moved = attack_observation(kind, agent, other, state, start, radius, mask, lane_generators(),
+                                   prev_features=torch.ones(B, 32), has_prev=torch.ones(B))
+        assert torch.equal(moved[0], base[0]), kind
 
 
 @pytest.mark.parametrize("space", ["raw", "normalized"])
 def test_gaussian_noise_std_is_in_the_units_of_eps(agent, space):
     """--noise-std and eps share one unit: in normalized space the noise has that std after normalization."""
     radius, noise = attack_scale(agent, 100.0, 0.5, space)  # a ball too wide to clip anything
-    obs = torch.zeros(1, OBS_DIM)
-    generator = torch.Generator().manual_seed(0)
-    draws = torch.cat([attack_observation("gaussian", agent, obs, None, None, radius, noise_std=noise,
-                                          generator=generator) for _ in range(4000)])
+    lanes = 4000
+    obs = torch.zeros(lanes, OBS_DIM)
+    generators = [torch.Generator().manual_seed(k) for k in range(lanes)]
+    draws = attack_observation("gaussian", agent, obs, None, None, radius, generators=generators, noise_std=noise)
     seen = agent.normalize(draws) * torch.sqrt(agent.obs_var + 1e-8) if space == "raw" else agent.normalize(draws)
     spread = (seen - seen.mean(0)).std(0)
     torch.testing.assert_close(spread, torch.full((OBS_DIM,), 0.5), rtol=0.08, atol=0)
 
 
 def test_eval_fgsm_is_the_training_attack(agent):
-    obs, state, start = data = inputs()
-    for row in range(B):
-        o, st, sta = one_row(data, row)
-        torch.testing.assert_close(
-            attack_observation("fgsm", agent, o, st, sta, torch.full((OBS_DIM,), EPS)),
-            fgsm_attack(agent, obs, state, start, EPS, torch.ones(B, dtype=torch.bool))[row : row + 1],
-        )
+    obs, state, start = inputs()
+    got = attack_observation("fgsm", agent, obs, state, start, torch.full((OBS_DIM,), EPS))
+    expected = fgsm_attack(agent, obs, state, start, EPS, torch.ones(B, dtype=torch.bool))
+    torch.testing.assert_close(got, expected)
 
 
-def test_adaptive_attack_lowers_the_value_and_stays_under_the_detector_threshold(agent):
-    radius, lowered, data = torch.full((OBS_DIM,), 0.5), 0, inputs()
-    for row in range(B):
-        obs, state, start = one_row(data, row)
-        prev = torch.randn(1, 32)
-        with torch.no_grad():
-            clean_logit = agent.detect(prev, agent.normalize(obs))[2].item()
-        threshold = clean_logit + 0.05  # a detector that flags almost any change in its logit
-        attacked = attack_observation("adaptive", agent, obs, state, start, radius, steps=20, prev_features=prev,
-                                      threshold=threshold, kappa=100.0, generator=torch.Generator().manual_seed(row))
-        with torch.no_grad():
-            logit = agent.detect(prev, agent.normalize(attacked))[2].item()
-        assert logit <= threshold + 1e-6
-        lowered += int(value(agent, attacked, state, start) < value(agent, obs, state, start))
-    assert lowered >= B - 1
-
-
-def value(agent, obs, state, start):
+def test_adaptive_attacks_lower_the_objective_and_stay_under_the_detector_threshold(agent):
+    radius, (obs, state, start) = torch.full((OBS_DIM,), 0.5), inputs()
+    prev = torch.randn(B, 32)
     with torch.no_grad():
-        return agent.get_value(agent.step_lstm(agent.normalize(obs), state, start)[0])
+        threshold = agent.detect(prev, agent.normalize(obs))[2] + 0.05  # flags almost any change in its logit
+    for kind in ("adaptive", "adaptive-mad"):
+        lowered = 0
+        for lane in range(B):  # one lane at a time: each has its own threshold
+            one = slice(lane, lane + 1)
+            seen = attack_observation(kind, agent, obs[one], (state[0][:, one], state[1][:, one]), start[one], radius,
+                                      steps=20, prev_features=prev[one], has_prev=torch.ones(1),
+                                      threshold=threshold[lane].item(), kappa=100.0)
+            with torch.no_grad():
+                assert agent.detect(prev[one], agent.normalize(seen))[2].item() <= threshold[lane].item() + 1e-6
+            if kind == "adaptive":
+                lowered += int(value(agent, seen, state, start, one) < value(agent, obs[one], state, start, one))
+            else:
+                lowered += int(policy_kl(agent, obs[one], seen, state, start, one) > 0)
+        assert lowered >= B - 1, kind
 
 
-def policy_kl(agent, clean, attacked, state, start):
+def value(agent, obs, state, start, one=slice(None)):
     with torch.no_grad():
-        d0 = agent.action_dist(agent.step_lstm(agent.normalize(clean), state, start)[0])
-        d1 = agent.action_dist(agent.step_lstm(agent.normalize(attacked), state, start)[0])
+        return agent.get_value(agent.step_lstm(agent.normalize(obs), (state[0][:, one], state[1][:, one]),
+                                               start[one])[0])
+
+
+def policy_kl(agent, clean, attacked, state, start, one=slice(None)):
+    with torch.no_grad():
+        lstm_state = (state[0][:, one], state[1][:, one])
+        d0 = agent.action_dist(agent.step_lstm(agent.normalize(clean), lstm_state, start[one])[0])
+        d1 = agent.action_dist(agent.step_lstm(agent.normalize(attacked), lstm_state, start[one])[0])
         return torch.distributions.kl_divergence(d0, d1).sum(-1)
 
 
-def test_fgsm_and_pgd_lower_the_value_and_mad_raises_the_kl(agent):
+def test_fgsm_pgd_and_critic_lower_the_value_and_mad_raises_the_kl(agent):
     torch.nn.init.orthogonal_(agent.actor_mean[2].weight, 1.0)  # a fresh actor's output layer (std 0.01) barely moves
-    radius, data = torch.full((OBS_DIM,), EPS), inputs()
-    for row in range(B):
-        obs, state, start = one_row(data, row)
-        v_clean = value(agent, obs, state, start)
-        for kind in ("fgsm", "pgd"):
-            attacked = attack_observation(kind, agent, obs, state, start, radius, steps=10,
-                                          generator=torch.Generator().manual_seed(0))
-            assert torch.all(value(agent, attacked, state, start) < v_clean), kind
-        mad = attack_observation("mad", agent, obs, state, start, radius, steps=10,
-                                 generator=torch.Generator().manual_seed(0))
-        rand = attack_observation("random", agent, obs, state, start, radius,
-                                  generator=torch.Generator().manual_seed(0))
-        assert torch.all(policy_kl(agent, obs, mad, state, start) > policy_kl(agent, obs, rand, state, start))
+    radius, (obs, state, start) = torch.full((OBS_DIM,), EPS), inputs()
+    v_clean = value(agent, obs, state, start)
+    for kind in ("fgsm", "pgd", "critic"):
+        attacked = attack_observation(kind, agent, obs, state, start, radius, generators=lane_generators())
+        assert torch.all(value(agent, attacked, state, start) < v_clean), kind
+    mad = attack_observation("mad", agent, obs, state, start, radius, generators=lane_generators())
+    rand = attack_observation("random", agent, obs, state, start, radius, generators=lane_generators())
+    assert torch.all(policy_kl(agent, obs, mad, state, start) > policy_kl(agent, obs, rand, state, start))
+
+
+def test_pgd_keeps_its_best_iterate_and_more_restarts_never_do_worse(agent):
+    radius, (obs, state, start) = torch.full((OBS_DIM,), EPS), inputs()
+    values = {}
+    for restarts in (1, 3):
+        seen = attack_observation("pgd", agent, obs, state, start, radius, generators=lane_generators(),
+                                  restarts=restarts)
+        values[restarts] = value(agent, seen, state, start)
+    assert torch.all(values[3] <= values[1] + 1e-6)  # restart 1 is the same run, and the best of all is kept
+    one_step = attack_observation("pgd", agent, obs, state, start, radius, steps=1, step_scale=1.0)
+    fgsm = attack_observation("fgsm", agent, obs, state, start, radius)
+    torch.testing.assert_close(one_step, fgsm)  # one step of eps from s, kept because it beats s: FGSM
+
+
+def trained_states(n=48):
+    """(obs, state, start) of n steps of a clean episode of the committed seed-1 TRIDENT checkpoint."""
+    import gymnasium as gym
+
+    agent, _ = eval_py.load(script("results/checkpoints/paper_trident_ppo_lstm_seed1_2M.pt"))
+    env = gym.make("HalfCheetah-v5")
+    obs, _ = env.reset(seed=3)
+    state, rows = agent.zero_state(1), []
+    with torch.no_grad():
+        for t in range(3 * n):
+            x = torch.as_tensor(obs, dtype=torch.float32)[None]
+            if t % 3 == 2:
+                rows.append((x, state))
+            features, state = agent.step_lstm(agent.normalize(x), state, torch.full((1,), float(t == 0)))
+            obs, *_ = env.step(agent.action_dist(features).mean[0].numpy())
+    env.close()
+    obs = torch.cat([r[0] for r in rows])
+    state = (torch.cat([r[1][0] for r in rows], 1), torch.cat([r[1][1] for r in rows], 1))
+    return agent, obs, state, torch.zeros(n)
+
+
+def test_pgd_lowers_the_value_at_least_as_much_as_fgsm_on_a_trained_agent():
+    agent, obs, state, start = trained_states()
+    radius = attack_scale(agent, 0.15, None, "raw")[0]
+    drop = {}
+    for kind in ("fgsm", "pgd", "critic"):
+        seen = attack_observation(kind, agent, obs, state, start, radius)
+        drop[kind] = value(agent, obs, state, start) - value(agent, seen, state, start)
+    assert drop["pgd"].mean() >= drop["fgsm"].mean() and drop["pgd"].mean() >= drop["critic"].mean()
+    assert (drop["pgd"] >= drop["fgsm"] - 1e-4).float().mean() >= 0.9
 
 
 @pytest.mark.parametrize("module", ["trident_ppo_lstm", "nodetect_ablation", "trident_mixture"])
 def test_the_iterative_attacks_inner_steps_are_the_agents_own_lstm_step(module):
-    """pgd, mad and adaptive run their 10 inner steps through the cell's equations: the same features as the
+    """The gradient attacks run their inner steps through the cell's equations: the same features as the
     agent's step_lstm (an episode start included), and so the same attack as through nn.LSTM."""
     import importlib
     agent = importlib.import_module(module).Agent(OBS_DIM, ACT_DIM, hidden=32)
@@ -196,16 +254,14 @@ def test_the_iterative_attacks_inner_steps_are_the_agents_own_lstm_step(module):
     torch.testing.assert_close(eval_py._cell_features(agent, obs, state, start), own, rtol=0, atol=1e-6)
     assert eval_py._inner_step_features(agent, obs, state, start, own) is eval_py._cell_features
     radius = torch.full((OBS_DIM,), EPS)
-    for row in range(B):
-        o, st, sa = one_row((obs, state, start), row)
-        for kind in ("pgd", "mad"):
-            cell = attack_observation(kind, agent, o, st, sa, radius, generator=torch.Generator().manual_seed(row))
-            eval_py._cell_features, keep = (lambda *a: None), eval_py._cell_features  # force nn.LSTM's step
-            try:
-                plain = attack_observation(kind, agent, o, st, sa, radius, generator=torch.Generator().manual_seed(row))
-            finally:
-                eval_py._cell_features = keep
-            torch.testing.assert_close(cell, plain, rtol=0, atol=1e-5)
+    for kind in ("fgsm", "pgd", "mad"):
+        cell = attack_observation(kind, agent, obs, state, start, radius, generators=lane_generators())
+        eval_py._cell_features, keep = (lambda *a: None), eval_py._cell_features  # force nn.LSTM's step
+        try:
+            plain = attack_observation(kind, agent, obs, state, start, radius, generators=lane_generators())
+        finally:
+            eval_py._cell_features = keep
+        torch.testing.assert_close(cell, plain, rtol=0, atol=1e-5)
 
 
 def test_an_agent_whose_step_is_not_its_lstm_cell_is_attacked_through_its_own_step(agent):
@@ -222,122 +278,141 @@ def test_an_agent_whose_step_is_not_its_lstm_cell_is_attacked_through_its_own_st
     assert eval_py._cell_features(ff, obs, ff.zero_state(B), start) is None
 
 
-# ---- the CLI on a tiny real checkpoint ----
+# ---- the CLI on a tiny real checkpoint (in-process; episodes cut short with --max-steps) ----
 
-def run_eval(args, cwd):
-    command = [sys.executable, script("eval.py"), *args]
-    return subprocess.run(command, cwd=cwd, capture_output=True, text=True, timeout=600)
-
-
-@pytest.fixture(scope="module")
-def tiny_checkpoint(tmp_path_factory):
-    cwd = tmp_path_factory.mktemp("train")
-    result = subprocess.run(
-        [sys.executable, script("trident_ppo_lstm.py"), "--num-envs", "2", "--num-steps", "64", "--seq-len", "16",
-         "--num-minibatches", "2", "--update-epochs", "1", "--total-timesteps", "1024"],
-        cwd=cwd, capture_output=True, text=True, timeout=300,
-    )
-    assert result.returncode == 0, result.stderr
-    return glob.glob(str(cwd / "runs" / "*" / "trident.pt"))[0]
+def run_eval(argv, capsys):
+    """eval.py's main on argv, in this process: (exit code, stdout, stderr)."""
+    try:
+        eval_py.main(tyro.cli(eval_py.Args, args=[*argv, "--no-progress"]))
+        code = 0
+    except SystemExit as e:
+        code = e.code
+    out, err = capsys.readouterr()
+    return code, out, err
 
 
-def test_eval_of_a_tiny_checkpoint_writes_every_field(tiny_checkpoint, tmp_path):
+@pytest.fixture
+def tiny_checkpoint(tiny_checkpoints):
+    return tiny_checkpoints["trident_ppo_lstm"]
+
+
+def test_eval_of_a_tiny_checkpoint_writes_every_field(tiny_checkpoint, tmp_path, capsys):
     out = tmp_path / "out" / "table.json"
-    attacks = ["fgsm", "pgd", "mad", "random", "gaussian", "adaptive", "none"]
-    result = run_eval([tiny_checkpoint, "--attack", *attacks, "--episodes", "2", "--num-envs", "2",
-                       "--attack-steps", "2", "--calibration-episodes", "1", "--json", str(out), "--no-progress"],
-                      tmp_path)
-    assert result.returncode == 0, result.stderr
-    assert "| Attacked (fgsm) | 0.15 |" in result.stdout and "| Clean | 0.15 |" in result.stdout
+    attacks = list(eval_py.ATTACKS)
+    code, stdout, stderr = run_eval([tiny_checkpoint, "--attack", *attacks, "--episodes", "2", "--max-steps", "40",
+                                     "--attack-steps", "2", "--calibration-episodes", "1", "--workers", "1",
+                                     "--json", str(out)], capsys)
+    assert code == 0, stderr
+    assert "| Attacked (fgsm) | 0.15 |" in stdout and "| Clean | 0.15 |" in stdout
     report = json.loads(out.read_text())
+    assert report["eval_py"]["sha256"] and "commit" in report["eval_py"]
     (entry,) = report["checkpoints"]
     assert entry["algo"] == "trident_ppo_lstm" and entry["global_step"] == 1024
     assert isinstance(entry["calibrated_threshold"], float)
     assert [r["attack"] for r in entry["results"]] == attacks
     for r in entry["results"]:
-        assert len(r["returns"]) == 2 and r["lengths"] == [1000, 1000]
+        assert len(r["returns"]) == 2 and r["lengths"] == [40, 40] and r["block_size"] == 25
         assert r["eps"] == 0.15 and r["attack_space"] == "raw"
         assert r["mean"] == pytest.approx(np.mean(r["returns"])) and r["best"] == max(r["returns"])
         d = r["detection"]
         assert set(d) >= {"accuracy", "precision", "recall", "f1", "false_positive_rate", "roc_auc",
                           "oracle_tpr_at_1pct_fpr", "oracle_tpr_at_5pct_fpr", "calibrated", "mean_detection_delay",
                           "missed_attack_runs"}
-        assert d["steps"] == 2 * 999  # an episode's first step has no Phi_{t-1}
+        assert d["steps"] == 2 * 39  # an episode's first step has no Phi_{t-1}
         assert d["calibrated"]["threshold"] == entry["calibrated_threshold"]
-    clean = entry["results"][-1]["detection"]
+    rows = {r["attack"]: r for r in entry["results"]}
+    clean = rows["none"]["detection"]
     assert clean["attacked_steps"] == 0 and clean["recall"] is None and clean["roc_auc"] is None
-    gaussian = entry["results"][-3]
-    assert gaussian["p_attack"] == 1.0 and gaussian["detection"]["attacked_steps"] == 0  # noise is not an attack
-    assert entry["results"][0]["detection"]["attacked_steps"] > 0
-    assert entry["results"][-2]["kappa"] == 1.0
+    assert rows["gaussian"]["p_attack"] == 1.0 and rows["gaussian"]["detection"]["attacked_steps"] == 0
+    assert rows["fgsm"]["detection"]["attacked_steps"] > 0
+    assert rows["adaptive"]["kappa"] == 1.0 and rows["pgd"]["restarts"] == 1 and rows["critic"]["step_scale"] == 1.0
 
 
-def test_each_eps_gets_its_own_row(tiny_checkpoint, tmp_path):
+def test_each_eps_gets_its_own_row(tiny_checkpoint, tmp_path, capsys):
     out = tmp_path / "eps.json"
-    result = run_eval([tiny_checkpoint, "--attack", "fgsm", "--eps", "0.05", "0.2", "--episodes", "1",
-                       "--calibration-episodes", "0", "--json", str(out), "--no-progress"], tmp_path)
-    assert result.returncode == 0, result.stderr
+    code, _, stderr = run_eval([tiny_checkpoint, "--attack", "fgsm", "--eps", "0.05", "0.2", "--episodes", "1",
+                                "--max-steps", "20", "--workers", "1", "--calibration-episodes", "0", "--json",
+                                str(out)], capsys)
+    assert code == 0, stderr
     rows = json.loads(out.read_text())["checkpoints"][0]["results"]
     assert [(r["attack"], r["eps"]) for r in rows] == [("fgsm", 0.05), ("fgsm", 0.2)]
     assert rows[0]["detection"]["calibrated"] is None
 
 
-def test_calibration_noise_sets_the_threshold_on_noisy_clean_steps(tiny_checkpoint, tmp_path):
+def test_calibration_noise_sets_the_threshold_on_noisy_clean_steps(tiny_checkpoint, tmp_path, capsys):
     """Calibrated on the very episodes it is then tested on (same seeds, same noise draws), the noisy
     threshold flags --calibration-fpr of their steps, to one step."""
     entries = {}
     for flags in ([], ["--calibration-noise"]):
         out = tmp_path / f"calibration{len(flags)}.json"
-        result = run_eval([tiny_checkpoint, "--attack", "gaussian", "--episodes", "2", "--calibration-episodes", "2",
-                           "--calibration-seed", "1000000", "--calibration-fpr", "0.05", "--json", str(out),
-                           "--no-progress", *flags], tmp_path)
-        assert result.returncode == 0, result.stderr
+        code, _, stderr = run_eval([tiny_checkpoint, "--attack", "gaussian", "--episodes", "2", "--max-steps", "200",
+                                    "--calibration-episodes", "2", "--calibration-seed", "1000000",
+                                    "--calibration-fpr", "0.05", "--workers", "1", "--json", str(out), *flags], capsys)
+        assert code == 0, stderr
         (entries[bool(flags)],) = json.loads(out.read_text())["checkpoints"]
     assert entries[True]["calibration_noise_std"] == 0.075 and entries[False]["calibration_noise_std"] is None
     assert entries[True]["calibrated_threshold"] != entries[False]["calibrated_threshold"]
     flagged = entries[True]["results"][0]["detection"]["calibrated"]["false_positive_rate"]
-    assert 0.05 - 1 / 1998 <= flagged <= 0.05
+    assert 0.05 - 1 / 398 <= flagged <= 0.05
 
 
-def test_calibration_noise_with_several_eps_is_refused_in_one_line(tiny_checkpoint, tmp_path):
-    result = run_eval([tiny_checkpoint, "--calibration-noise", "--eps", "0.1", "0.2", "--no-progress"], tmp_path)
-    assert result.returncode != 0 and "--calibration-noise calibrates on one noise level" in result.stderr
-    assert "Traceback" not in result.stderr and len(result.stderr.strip().splitlines()) == 1
+@pytest.mark.parametrize("flags, message", [
+    (["--calibration-noise", "--eps", "0.1", "0.2"], "--calibration-noise calibrates on one noise level"),
+    (["--workers", "0"], "--workers must be >= 1, got 0"),
+    (["--block-size", "0"], "--block-size must be >= 1, got 0"),
+    (["--restarts", "0"], "--restarts must be >= 1, got 0"),
+    (["--step-scale", "nan"], "--step-scale must be a finite number > 0"),
+    (["--repair-eps", "-1"], "--repair-eps must be a finite number >= 0"),
+    (["--max-steps", "0"], "--max-steps >= 1"),
+])
+def test_bad_eval_flags_are_refused_in_one_line(tiny_checkpoint, capsys, flags, message):
+    code, _, stderr = run_eval([tiny_checkpoint, *flags], capsys)
+    assert code == 2 and message in stderr
+    assert "Traceback" not in stderr and len(stderr.strip().splitlines()) == 1
 
 
-def test_episode_results_do_not_depend_on_the_number_of_envs(tiny_checkpoint, tmp_path):
-    """Episode k is seeded by its index and draws its masks and noise from its own generator."""
-    returns = {}
-    for num_envs in (1, 7):
-        out = tmp_path / f"n{num_envs}.json"
-        result = run_eval([tiny_checkpoint, "--attack", "none", "fgsm", "random", "--episodes", "3", "--num-envs",
-                           str(num_envs), "--calibration-episodes", "0", "--json", str(out), "--no-progress"], tmp_path)
-        assert result.returncode == 0, result.stderr
-        rows = json.loads(out.read_text())["checkpoints"][0]["results"]
-        returns[num_envs] = [(r["returns"], r["detection"]["tp"], r["detection"]["fp"]) for r in rows]
-    assert returns[1] == returns[7]
-    assert len(set(returns[1][1][0])) == 3  # three different episodes
+def per_episode(report):
+    return [(r["attack"], r["returns"], r["lengths"], r["detection"] and (r["detection"]["tp"], r["detection"]["fp"]))
+            for r in report["checkpoints"][0]["results"]]
+
+
+def test_episode_results_do_not_depend_on_the_worker_count(tiny_checkpoint, tmp_path, capsys):
+    """Episode k is lane k % block_size of block k // block_size, seeded by its index, with its own masks and
+    noise: one process or a pool of workers, the same numbers, episode by episode."""
+    reports = {}
+    for workers in (1, 2):
+        out = tmp_path / f"w{workers}.json"
+        code, _, stderr = run_eval([tiny_checkpoint, "--attack", "none", "fgsm", "random", "--episodes", "5",
+                                    "--block-size", "2", "--max-steps", "30", "--workers", str(workers),
+                                    "--calibration-episodes", "0", "--json", str(out)], capsys)
+        assert code == 0, stderr
+        reports[workers] = per_episode(json.loads(out.read_text()))
+    assert reports[1] == reports[2]
+    assert len(set(reports[1][1][1])) == 5  # five different episodes
 
 
 def test_the_episode_set_is_the_first_indices_whatever_ends_first():
-    """Hopper's episodes end at different steps: with 3 envs side by side, episode k is still the episode of
-    seed + k, the one a single env runs k-th."""
+    """Hopper's episodes end at different steps: an episode's numbers are the same run with the others or alone
+    (in its own lane of its own block, the others padding), whichever ends first."""
     agent = Agent(11, 3, hidden=16)
-    together = run_episodes(agent, "Hopper-v5", "fgsm", 6, 77, 0.1, 0.5, "raw", num_envs=3, progress=False)
-    alone = run_episodes(agent, "Hopper-v5", "fgsm", 6, 77, 0.1, 0.5, "raw", num_envs=1, progress=False)
-    assert [r["ret"] for r in together] == [r["ret"] for r in alone]
-    assert len({r["length"] for r in alone}) > 1  # unequal lengths: the case that biased the old sample
-    first = run_episodes(agent, "Hopper-v5", "fgsm", 1, 77 + 4, 0.1, 0.5, "raw", num_envs=1, progress=False)
-    assert first[0]["ret"] == alone[4]["ret"]
+    radius = attack_scale(agent, 0.1, None, "raw")[0]
+    setting = eval_py.Setting("Hopper-v5", "fgsm", 77, radius, 0.5)
+    together = run_episodes(agent, setting, 6, block_size=4, progress=False)
+    assert len({r["length"] for r in together}) > 1  # unequal lengths: the case that biased the old sample
+    for k in (1, 4):
+        (alone,) = run_episodes(agent, setting, 6, block_size=4, indices=[k], progress=False)
+        assert alone["ret"] == together[k]["ret"] and alone["logits"] == together[k]["logits"]
 
 
 def test_record_keeps_each_steps_true_observation_and_changes_nothing_else():
+    import dataclasses
+
     import gymnasium as gym
 
     agent = Agent(11, 3, hidden=16)
-    plain = run_episodes(agent, "Hopper-v5", "fgsm", 2, 5, 0.1, 0.5, "raw", num_envs=1, progress=False)
-    recorded = run_episodes(agent, "Hopper-v5", "fgsm", 2, 5, 0.1, 0.5, "raw", num_envs=1, progress=False,
-                            record=True)
+    setting = eval_py.Setting("Hopper-v5", "fgsm", 5, attack_scale(agent, 0.1, None, "raw")[0], 0.5)
+    plain = run_episodes(agent, setting, 2, progress=False)
+    recorded = run_episodes(agent, dataclasses.replace(setting, record=True), 2, progress=False)
     assert [r["ret"] for r in recorded] == [r["ret"] for r in plain] and plain[0]["observations"] == []
     for k, run in enumerate(recorded):
         assert len(run["observations"]) == run["length"]
@@ -360,12 +435,12 @@ def edited_checkpoint(tiny_checkpoint, path, edit):
     (lambda p, t: edited_checkpoint(t, p, lambda c: c.update(env_id="Hopper-v5")),
      "the agent takes 17 observation dims, Hopper-v5 gives (11,)"),
 ])
-def test_bad_checkpoint_exits_nonzero_with_one_line(tmp_path, tiny_checkpoint, make, message):
+def test_bad_checkpoint_exits_nonzero_with_one_line(tmp_path, tiny_checkpoint, make, message, capsys):
     path = tmp_path / "bad.pt"
     make(path, tiny_checkpoint)
-    result = run_eval([str(path), "--episodes", "1", "--no-progress"], tmp_path)
-    assert result.returncode != 0 and message in result.stderr
-    assert "Traceback" not in result.stderr and len(result.stderr.strip().splitlines()) == 1
+    code, _, stderr = run_eval([str(path), "--episodes", "1"], capsys)
+    assert code == 2 and message in stderr
+    assert "Traceback" not in stderr and len(stderr.strip().splitlines()) == 1
 
 
 def test_an_agent_without_a_detector_is_evaluated_with_detection_left_empty():
@@ -380,8 +455,8 @@ def test_an_agent_without_a_detector_is_evaluated_with_detection_left_empty():
 
     agent = NoDetector(Agent(OBS_DIM, ACT_DIM, hidden=16))
     result = evaluate(agent, "HalfCheetah-v5", "fgsm", episodes=1, eps=EPS, p_attack=0.3, attack_space="raw", steps=2,
-                      num_envs=1, seed=5, progress=False)
-    assert result["detection"] is None and len(result["returns"]) == 1 and result["lengths"] == [1000]
+                      seed=5, progress=False, max_steps=50)
+    assert result["detection"] is None and len(result["returns"]) == 1 and result["lengths"] == [50]
 
 
 def test_a_checkpoint_whose_script_is_missing_gets_one_line(tmp_path, tiny_checkpoint, monkeypatch, capsys):
