@@ -140,7 +140,10 @@ class RolloutStep:
     def __call__(self, agent, obs_raw, lstm_state, episode_start, attack_mask, eps, attack_space):
         if agent is not self.agent or float(eps) != self.eps or attack_space != self.attack_space:
             raise ValueError("accel.RolloutStep was built for another agent, eps or attack space")
-        if self.fallen_back:
+        finite = all(torch.isfinite(x).all() for x in (obs_raw, *lstm_state))
+        if self.fallen_back or (not finite and self.readable_step is not None):
+            # the C step clamps a NaN to the clip (fminf/fmaxf): non-finite inputs take the script's step, which
+            # carries them on to the non-finite-loss stop
             return self.readable_step(agent, obs_raw, lstm_state, episode_start, attack_mask, eps, attack_space)
         self.calls += 1
         if self.readable_step is not None and self.calls % RECHECK_EVERY == 1:
@@ -225,16 +228,19 @@ def fused_unroll(agent, obs_norm, starts, init_state):
     return out[pos, segment].reshape(B, T, agent.hidden).transpose(0, 1)
 
 
+PROBE_ENVS = 8  # rows of the start-up check, whatever the run's env count: every case below needs a row
+
+
 def probe_inputs(agent, num_envs, generator):
     """Observations around the agent's statistics (one dimension past the clip), a random state, and the
-    masks the check needs: some envs at an episode start, some attacked, some both."""
+    masks the check needs: envs at an episode start or not, attacked or not, in all four combinations."""
     std = torch.sqrt(agent.obs_var + 1e-8)
     obs = agent.obs_mean + 1.5 * std * torch.randn(num_envs, agent.obs_dim, generator=generator)
     obs[0, 0] = agent.obs_mean[0] + 2 * agent.clip_obs * std[0]  # beyond the clip: no gradient, no perturbation
     state = tuple(0.5 * torch.randn(1, num_envs, agent.hidden, generator=generator) for _ in range(2))
     start = (torch.arange(num_envs) % 3 == 1).float()
     mask = torch.arange(num_envs) % 2 == 0
-    mask[1] = True  # attacked at an episode start
+    mask[1] = True  # attacked at an episode start (rows 1 and 4); 7: a start, unattacked; 3, 5: neither
     return obs, state, start, mask
 
 
@@ -260,12 +266,13 @@ def step_difference(agent, readable_step, lib, num_envs, eps):
     generator = torch.Generator().manual_seed(0)
     for attack_space in ("raw", "normalized"):
         reference, fast = copy.deepcopy(agent), copy.deepcopy(agent)
-        obs, state, start, mask = probe_inputs(agent, num_envs, generator)
+        obs, state, start, mask = probe_inputs(agent, PROBE_ENVS, generator)  # the run's num_envs may be 1
         with torch.random.fork_rng():  # the same action noise for both, and the run's own stream untouched
             torch.manual_seed(1)
             expected = readable_step(reference, obs, state, start, mask, eps, attack_space)
             torch.manual_seed(1)
-            got = RolloutStep(lib, fast, num_envs, eps, attack_space)(fast, obs, state, start, mask, eps, attack_space)
+            got = RolloutStep(lib, fast, PROBE_ENVS, eps, attack_space)(fast, obs, state, start, mask, eps,
+                                                                        attack_space)
         difference = outputs_difference(got, expected, fast, reference)
         if difference:
             return f"{difference} in attack space {attack_space}"

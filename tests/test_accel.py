@@ -240,3 +240,49 @@ def test_attach_unroll_gives_the_fused_unroll_only_where_it_matches(capsys):
     agent.critic = nn.Sequential(nn.Linear(32, 32), nn.ReLU(), nn.Linear(32, 1))
     assert accel.attach_unroll(agent, Agent.unroll) is Agent.unroll
     assert "does not fit this agent" in capsys.readouterr().err
+
+
+@needs_gcc
+@pytest.mark.parametrize("num_envs", [1, 2, 3])
+def test_attach_checks_and_runs_the_c_step_with_few_envs(capsys, num_envs):
+    """CleanRL's default is one env: the start-up check probes its own rows (attacked or not, at a start or not),
+    so a run with 1-3 envs gets the C step, which then gives the script's numbers on the run's own env count."""
+    agent = make_agent()
+    step_fn, _ = accel.attach(agent, rollout_step, Agent.unroll, num_envs, EPS, "raw")
+    assert isinstance(step_fn, accel.RolloutStep), capsys.readouterr().err
+    obs, state, start, mask = (x[:num_envs] if torch.is_tensor(x) else tuple(s[:, :num_envs] for s in x)
+                               for x in step_inputs())
+    reference = copy.deepcopy(agent)
+    torch.manual_seed(3)
+    expected = rollout_step(reference, obs, state, start, mask, EPS, "raw")
+    torch.manual_seed(3)
+    got = step_fn(agent, obs, state, start, mask, EPS, "raw")
+    assert accel.outputs_difference(got, expected, agent, reference) is None
+
+
+@needs_gcc
+@pytest.mark.parametrize("where", ["observation", "state"])
+def test_non_finite_inputs_give_what_the_scripts_step_gives(where, monkeypatch):
+    """A NaN observation or state goes through the script's own step (the C code would clamp a NaN to the clip),
+    so both paths carry the NaN on to the features, the action and the non-finite-loss stop."""
+    monkeypatch.setattr(torch.distributions.Distribution, "_validate_args", False)  # as the scripts run
+    agent = make_agent()
+    obs, state, start, mask = step_inputs()
+    if where == "observation":
+        obs[2, 3] = float("nan")
+    else:
+        state[1][0, 2, 5] = float("nan")
+    reference, fast = copy.deepcopy(agent), copy.deepcopy(agent)
+    step = accel.RolloutStep(accel.load_library(), fast, NUM_ENVS, EPS, "raw", readable_step=rollout_step)
+    clean = step_inputs()
+    rollout_step(reference, *clean, EPS, "raw")
+    step(fast, *clean, EPS, "raw")  # the first call is also the periodic recheck: the next one is the C step's
+    torch.manual_seed(7)
+    expected = rollout_step(reference, obs, state, start, mask, EPS, "raw")
+    torch.manual_seed(7)
+    got = step(fast, obs, state, start, mask, EPS, "raw")
+    for a, b in zip(got[:3] + (got[4],), expected[:3] + (expected[4],)):
+        torch.testing.assert_close(a, b, equal_nan=True)
+    assert not torch.isfinite(got[2][2]).all()  # (a NaN observation also poisons the statistics: every env's)
+    assert torch.equal(torch.isfinite(got[2]), torch.isfinite(expected[2]))
+    assert torch.equal(torch.isnan(fast.obs_mean), torch.isnan(reference.obs_mean))

@@ -65,23 +65,42 @@ def stored_state():
     return torch.randn(1, B, HIDDEN), torch.randn(1, B, HIDDEN)
 
 
-@pytest.mark.parametrize("init", [None, "stored"])
+@pytest.mark.parametrize("init", ["stored", "zero"])
 def test_ratio_is_one_at_the_first_minibatch(init):
+    """log pi_old comes from the rollout (one step_lstm per step, the state carried through, as the acting policy
+    ran); the update's comes from the TBPTT unroll of minibatches of whole sequences. With the stored state the
+    ratio is 1; with a zero state (Alg. 1 l.19 as written) it is 1 only on sequences that open an episode."""
     agent = Agent(OBS_DIM, ACT_DIM, HIDDEN)
-    obs, starts = sequences_with_boundaries()
-    init = stored_state() if init else agent.zero_state(B)
+    obs = torch.randn(3 * T, 2, OBS_DIM)  # 2 envs, 3 sequences each
+    starts = torch.zeros(3 * T, 2)
+    starts[0] = 1
+    starts[T, 1] = 1  # env 1's second sequence opens an episode
+    starts[2 * T + 5, 0] = 1  # env 0: a boundary inside its third sequence
+    state, features, chunk_states = agent.zero_state(2), [], []
     with torch.no_grad():
-        features = agent.unroll(obs, starts, init)
-        actions = agent.action_dist(features).sample()
-        # the whole batch, as after the rollout
-        _, old_logprob, _, old_value = evaluate_sequences(agent, Agent.unroll, obs, starts, actions, init)
-    for mb in (np.array([4, 0, 2]), np.array([1, 3, 5])):  # minibatches mixing sequences with and without boundaries
-        mb_init = (init[0][:, mb], init[1][:, mb])
-        mb_args = (obs[:, mb], starts[:, mb], actions[:, mb], mb_init)
-        _, new_logprob, _, new_value = evaluate_sequences(agent, Agent.unroll, *mb_args)
-        ratio = (new_logprob - old_logprob[:, mb]).exp()
-        torch.testing.assert_close(ratio, torch.ones_like(ratio), rtol=0, atol=1e-5)
-        torch.testing.assert_close(new_value, old_value[:, mb], rtol=1e-5, atol=1e-6)
+        for t in range(3 * T):
+            if t % T == 0:
+                chunk_states.append(state)
+            phi, state = agent.step_lstm(obs[t], state, starts[t])
+            features.append(phi)
+        dist = agent.action_dist(torch.stack(features))
+        actions = dist.sample()
+        old_logprob = dist.log_prob(actions).sum(-1)  # (3T, 2)
+    seq = lambda x: x.reshape(3, T, 2, *x.shape[2:]).transpose(0, 1).reshape(T, 6, *x.shape[2:])  # noqa: E731
+    b_init = (torch.cat([s[0] for s in chunk_states], 1), torch.cat([s[1] for s in chunk_states], 1))
+    if init == "zero":
+        b_init = agent.zero_state(6)
+    for mb in (np.array([4, 0, 2]), np.array([1, 3, 5])):
+        mb_init = (b_init[0][:, mb], b_init[1][:, mb])
+        _, new_logprob, _, _ = evaluate_sequences(agent, Agent.unroll, seq(obs)[:, mb], seq(starts)[:, mb],
+                                                  seq(actions)[:, mb], mb_init)
+        ratio = (new_logprob - seq(old_logprob)[:, mb]).exp()
+        for column, sequence in enumerate(mb):
+            opens_episode = bool(seq(starts)[0, sequence])
+            if init == "stored" or opens_episode:
+                torch.testing.assert_close(ratio[:, column], torch.ones(T), rtol=0, atol=1e-5)
+            else:
+                assert (ratio[:, column] - 1).abs().max() > 1e-3, sequence
 
 
 def test_checkpoint_round_trip_gives_the_same_actions(tmp_path):
