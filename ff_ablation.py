@@ -60,7 +60,8 @@ class Args:
     num_envs: int = 8
     """the number of parallel game environments"""
     num_steps: int = 256
-    """the number of steps to run in each environment per policy rollout (N_steps)"""
+    """the number of steps to run in each environment per policy rollout (N_steps); episodes and the LSTM state
+    carry over from one rollout to the next, as in CleanRL (Alg. 1 l.3 resets them each iteration)"""
     gamma: float = 0.99
     """the discount factor gamma"""
     gae_lambda: float = 0.95
@@ -70,7 +71,7 @@ class Args:
     update_epochs: int = 10
     """the K epochs to update the policy"""
     norm_adv: bool = True
-    """toggles advantages normalization (Alg. 1 l.16)"""
+    """toggles advantages normalization, per minibatch as in CleanRL (Alg. 1 l.16 normalizes the whole batch)"""
     clip_coef: float = 0.2
     """the surrogate clipping coefficient (epsilon_clip)"""
     clip_vloss: bool = True
@@ -80,7 +81,7 @@ class Args:
     vf_coef: float = 0.5
     """coefficient of the value function (c_1 = 0.5 * vf_coef, as in CleanRL)"""
     max_grad_norm: float = 0.5
-    """the maximum norm for the gradient clipping (g_max)"""
+    """the maximum norm for the gradient clipping (g_max), of the RL parameters and of the detector's apart"""
     target_kl: Optional[float] = None
     """the target KL divergence threshold (early stop of the epochs)"""
 
@@ -124,9 +125,9 @@ def parse_args():
         with contextlib.redirect_stderr(box):
             return tyro.cli(Args)
     except SystemExit as e:
-        lines = [line.strip(" │╭╮╰╯─") for line in box.getvalue().splitlines()]
+        lines = [line.strip(" │╭╮╰╯─|") for line in box.getvalue().splitlines()]  # rich or ASCII box
         if e.code and any(lines[1:]):
-            fail(next(line for line in lines[1:] if line))
+            fail(next(line for line in lines[1:] if any(c.isalnum() for c in line)))
         sys.stderr.write(box.getvalue())
         raise
 
@@ -322,6 +323,26 @@ def focal_loss(logits, labels, alpha=0.25, gamma=2.0):
     return alpha_t * (1 - p_t) ** gamma * bce
 
 
+def truncation_bootstrap(agent, final_obs, lstm_state, idx, gamma):
+    """gamma * V(final_obs) for the envs idx whose episode a time limit cut: one more LSTM step from each episode's
+    own state (the state after its last step; the reset at the next step is for the new episode)."""
+    with torch.no_grad():
+        final_state = (lstm_state[0][:, idx], lstm_state[1][:, idx])
+        no_start = torch.zeros(len(idx), device=final_obs.device)
+        final_features, _ = agent.step_lstm(agent.normalize(final_obs), final_state, no_start)
+        return gamma * agent.get_value(final_features)
+
+
+def clip_grad_norms(agent, max_grad_norm):
+    """l.27's gradient clip, on the RL parameters (backbone, actor, critic) and on the detector's apart: the
+    detector's gradients never reach the backbone, so they must not scale the RL step either. Returns both norms."""
+    detector = {id(p) for p in agent.detector.parameters()}
+    rl_params = [p for p in agent.parameters() if id(p) not in detector]
+    detector_params = [p for p in agent.parameters() if id(p) in detector]
+    return (nn.utils.clip_grad_norm_(rl_params, max_grad_norm, foreach=True),
+            nn.utils.clip_grad_norm_(detector_params, max_grad_norm, foreach=True))
+
+
 def evaluate_steps(agent, obs_norm, actions):
     """The update's forward over a minibatch of single steps (B, ...): features, log-probs, entropy, values."""
     features = agent.backbone(obs_norm)
@@ -490,13 +511,9 @@ if __name__ == "__main__":
             next_obs_np, reward, terminations, truncations, infos = envs.step(action)
             reward = torch.as_tensor(reward, dtype=torch.float32, device=device)
             idx = np.nonzero(truncations & ~terminations)[0]  # a time-limit cut: bootstrap with V(final_obs)
-            if len(idx) > 0:  # under the episode's own state (an env that also terminated gets no bootstrap)
+            if len(idx) > 0:  # (an env that also terminated gets no bootstrap)
                 final_obs = torch.as_tensor(np.stack(infos["final_obs"][idx]), dtype=torch.float32, device=device)
-                with torch.no_grad():
-                    final_state = (lstm_state[0][:, idx], lstm_state[1][:, idx])
-                    no_start = torch.zeros(len(idx), device=device)
-                    final_features, _ = agent.step_lstm(agent.normalize(final_obs), final_state, no_start)
-                    reward[idx] += args.gamma * agent.get_value(final_features)
+                reward[idx] += truncation_bootstrap(agent, final_obs, lstm_state, idx, args.gamma)
             rewards[step] = reward
             next_obs = torch.as_tensor(next_obs_np, dtype=torch.float32, device=device)
             next_done = np.logical_or(terminations, truncations)
@@ -584,7 +601,7 @@ if __name__ == "__main__":
 
                 optimizer.zero_grad()  # l.27
                 loss.backward()
-                nn.utils.clip_grad_norm_(agent.parameters(), args.max_grad_norm, foreach=True)
+                clip_grad_norms(agent, args.max_grad_norm)
                 optimizer.step()
 
             if args.target_kl is not None and approx_kl > args.target_kl:

@@ -65,7 +65,8 @@ class Args:
     num_envs: int = 8
     """the number of parallel game environments"""
     num_steps: int = 256
-    """the number of steps to run in each environment per policy rollout (N_steps)"""
+    """the number of steps to run in each environment per policy rollout (N_steps); episodes and the LSTM state
+    carry over from one rollout to the next, as in CleanRL (Alg. 1 l.3 resets them each iteration)"""
     gamma: float = 0.99
     """the discount factor gamma"""
     gae_lambda: float = 0.95
@@ -75,7 +76,7 @@ class Args:
     update_epochs: int = 10
     """the K epochs to update the policy"""
     norm_adv: bool = True
-    """toggles advantages normalization (Alg. 1 l.16)"""
+    """toggles advantages normalization, per minibatch as in CleanRL (Alg. 1 l.16 normalizes the whole batch)"""
     clip_coef: float = 0.2
     """the surrogate clipping coefficient (epsilon_clip)"""
     clip_vloss: bool = True
@@ -127,9 +128,9 @@ def parse_args():
         with contextlib.redirect_stderr(box):
             return tyro.cli(Args)
     except SystemExit as e:
-        lines = [line.strip(" │╭╮╰╯─") for line in box.getvalue().splitlines()]
+        lines = [line.strip(" │╭╮╰╯─|") for line in box.getvalue().splitlines()]  # rich or ASCII box
         if e.code and any(lines[1:]):
-            fail(next(line for line in lines[1:] if line))
+            fail(next(line for line in lines[1:] if any(c.isalnum() for c in line)))
         sys.stderr.write(box.getvalue())
         raise
 
@@ -326,6 +327,16 @@ def compute_gae(rewards, values, starts, next_value, next_start, gamma, gae_lamb
     return advantages, advantages + values
 
 
+def truncation_bootstrap(agent, final_obs, lstm_state, idx, gamma):
+    """gamma * V(final_obs) for the envs idx whose episode a time limit cut: one more LSTM step from each episode's
+    own state (the state after its last step; the reset at the next step is for the new episode)."""
+    with torch.no_grad():
+        final_state = (lstm_state[0][:, idx], lstm_state[1][:, idx])
+        no_start = torch.zeros(len(idx), device=final_obs.device)
+        final_features, _ = agent.step_lstm(agent.normalize(final_obs), final_state, no_start)
+        return gamma * agent.get_value(final_features)
+
+
 def evaluate_sequences(agent, unroll, obs_norm, starts, actions, init_state):
     """The update's forward over whole TBPTT sequences (T, B, ...): features, log-probs, entropy, values."""
     features = unroll(agent, obs_norm, starts, init_state)
@@ -512,13 +523,9 @@ if __name__ == "__main__":
             next_obs_np, reward, terminations, truncations, infos = envs.step(action)
             reward = torch.as_tensor(reward, dtype=torch.float32, device=device)
             idx = np.nonzero(truncations & ~terminations)[0]  # a time-limit cut: bootstrap with V(final_obs)
-            if len(idx) > 0:  # under the episode's own state (an env that also terminated gets no bootstrap)
+            if len(idx) > 0:  # (an env that also terminated gets no bootstrap)
                 final_obs = torch.as_tensor(np.stack(infos["final_obs"][idx]), dtype=torch.float32, device=device)
-                with torch.no_grad():
-                    final_state = (lstm_state[0][:, idx], lstm_state[1][:, idx])
-                    no_start = torch.zeros(len(idx), device=device)
-                    final_features, _ = agent.step_lstm(agent.normalize(final_obs), final_state, no_start)
-                    reward[idx] += args.gamma * agent.get_value(final_features)
+                reward[idx] += truncation_bootstrap(agent, final_obs, lstm_state, idx, args.gamma)
             rewards[step] = reward
             next_obs = torch.as_tensor(next_obs_np, dtype=torch.float32, device=device)
             next_done = np.logical_or(terminations, truncations)

@@ -62,9 +62,9 @@ def parse_args():
         with contextlib.redirect_stderr(box):
             return tyro.cli(Args)
     except SystemExit as e:
-        lines = [line.strip(" │╭╮╰╯─") for line in box.getvalue().splitlines()]
+        lines = [line.strip(" │╭╮╰╯─|") for line in box.getvalue().splitlines()]  # rich or ASCII box
         if e.code and any(lines[1:]):
-            fail(next(line for line in lines[1:] if line))
+            fail(next(line for line in lines[1:] if any(c.isalnum() for c in line)))
         sys.stderr.write(box.getvalue())
         raise
 

@@ -1,5 +1,5 @@
 # TRIDENT trained under a mixture of attacks (beyond the paper, its sections 7 and 8.2): each attacked step draws
-# its attack from --attacks (fgsm, pgd, random, mad: eval.py's, batched) and its eps from --eps-range, and clean
+# its attack from --attacks (fgsm, pgd, random, mad; batched) and its eps from --eps-range, and clean
 # steps get sensor noise labelled clean (--noise-prob), so the detector learns "does not fit the dynamics", not
 # FGSM's signature. A copy of trident_ppo_lstm.py changed only there: `diff` the two files to see it. With
 # --attacks fgsm --eps-range None --noise-prob 0 it trains the paper's algorithm, step for step (tested).
@@ -67,7 +67,8 @@ class Args:
     num_envs: int = 8
     """the number of parallel game environments"""
     num_steps: int = 256
-    """the number of steps to run in each environment per policy rollout (N_steps)"""
+    """the number of steps to run in each environment per policy rollout (N_steps); episodes and the LSTM state
+    carry over from one rollout to the next, as in CleanRL (Alg. 1 l.3 resets them each iteration)"""
     gamma: float = 0.99
     """the discount factor gamma"""
     gae_lambda: float = 0.95
@@ -77,7 +78,7 @@ class Args:
     update_epochs: int = 10
     """the K epochs to update the policy"""
     norm_adv: bool = True
-    """toggles advantages normalization (Alg. 1 l.16)"""
+    """toggles advantages normalization, per minibatch as in CleanRL (Alg. 1 l.16 normalizes the whole batch)"""
     clip_coef: float = 0.2
     """the surrogate clipping coefficient (epsilon_clip)"""
     clip_vloss: bool = True
@@ -87,7 +88,7 @@ class Args:
     vf_coef: float = 0.5
     """coefficient of the value function (c_1 = 0.5 * vf_coef, as in CleanRL)"""
     max_grad_norm: float = 0.5
-    """the maximum norm for the gradient clipping (g_max)"""
+    """the maximum norm for the gradient clipping (g_max), of the RL parameters and of the detector's apart"""
     target_kl: Optional[float] = None
     """the target KL divergence threshold (early stop of the epochs)"""
 
@@ -118,12 +119,13 @@ class Args:
 
     # the mixture (each piece off: the paper's algorithm)
     attacks: Tuple[Literal["fgsm", "pgd", "random", "mad", "adaptive"], ...] = ("fgsm", "pgd", "random", "mad")
-    """each attacked step draws one of these, uniformly (the paper: fgsm only; adaptive: eval.py's pgd that keeps
-    the detector's logit under 0)"""
+    """each attacked step draws one of these, uniformly (the paper: fgsm only; adaptive: pgd that keeps the
+    detector's logit under 0). pgd here is k steps of eps/k from a random start, last iterate: weaker than eval.py's
+    pgd (best iterate, 2.5 eps/k steps), which is its critic attack's kin (docs/detector.md)"""
     eps_range: Optional[Tuple[float, float]] = (0.1, 0.2)
     """each attacked step draws its eps uniformly from [low, high] (paper 8.2); none: always --eps"""
     attack_steps: int = 10
-    """k, the steps of pgd and mad (step size eps/k), as eval.py's"""
+    """k, the steps of pgd and mad (step size eps/k)"""
     noise_prob: float = 0.3
     """probability that a clean step gets gaussian sensor noise, labelled clean (0: none, the paper)"""
     noise_std: float = 0.075
@@ -153,9 +155,9 @@ def parse_args():
         with contextlib.redirect_stderr(box):
             return tyro.cli(Args)
     except SystemExit as e:
-        lines = [line.strip(" │╭╮╰╯─") for line in box.getvalue().splitlines()]
+        lines = [line.strip(" │╭╮╰╯─|") for line in box.getvalue().splitlines()]  # rich or ASCII box
         if e.code and any(lines[1:]):
-            fail(next(line for line in lines[1:] if line))
+            fail(next(line for line in lines[1:] if any(c.isalnum() for c in line)))
         sys.stderr.write(box.getvalue())
         raise
 
@@ -347,7 +349,7 @@ def perturb(agent, obs_raw, lstm_state, episode_start, radius, kinds, steps, rng
     on -V from a random start, projected back on the ball; mad: the same on KL(pi(clean) || pi(attacked)). pgd and
     mad share each step's backward (an env's gradient is its own objective's: envs are independent); adaptive: pgd
     minus kappa * max(0, detector logit given prev_features, Phi_{t-1}), keeping the lowest-V iterate the detector
-    does not flag (eval.py's; pgd at an episode's first step). The gradient goes through the normalization and the
+    does not flag (pgd at an episode's first step). The gradient goes through the normalization and the
     LSTM from each env's own state, which is not advanced."""
     obs_seen = obs_raw.clone()
     for name in ("random", "fgsm", "iterative"):
@@ -454,6 +456,38 @@ def focal_loss(logits, labels, alpha=0.25, gamma=2.0):
     p_t = labels * p + (1 - labels) * (1 - p)
     alpha_t = labels * alpha + (1 - labels) * (1 - alpha)
     return alpha_t * (1 - p_t) ** gamma * bce
+
+
+def truncation_bootstrap(agent, final_obs, lstm_state, idx, gamma):
+    """gamma * V(final_obs) for the envs idx whose episode a time limit cut: one more LSTM step from each episode's
+    own state (the state after its last step; the reset at the next step is for the new episode)."""
+    with torch.no_grad():
+        final_state = (lstm_state[0][:, idx], lstm_state[1][:, idx])
+        no_start = torch.zeros(len(idx), device=final_obs.device)
+        final_features, _ = agent.step_lstm(agent.normalize(final_obs), final_state, no_start)
+        return gamma * agent.get_value(final_features)
+
+
+def detection_loss(agent, features, obs_norm, clean_norm, labels, has_prev, args):
+    """Alg. 1 l.22-25 over whole sequences (T, B, ...): s_hat_t = g_phi(detach(Phi_{t-1})) is set against s_t (the
+    residual of what arrived) and the clean s_t (the prediction's target), t = 1..T-1, where Phi_{t-1} is of the
+    same episode (has_prev). Returns L_detect = L_focal + pred_coef * L_pred, and both parts."""
+    obs_pred, _, det_logits = agent.detect(features[:-1].detach(), obs_norm[1:])  # Phi_{t-1} with s_t
+    valid = has_prev[1:]
+    num_valid = valid.sum().clamp(min=1)
+    focal = (focal_loss(det_logits, labels[1:], args.focal_alpha, args.focal_gamma) * valid).sum() / num_valid
+    pred_loss = (((obs_pred - clean_norm[1:]) ** 2).mean(-1) * valid).sum() / num_valid
+    return focal + args.pred_coef * pred_loss, focal, pred_loss
+
+
+def clip_grad_norms(agent, max_grad_norm):
+    """l.27's gradient clip, on the RL parameters (backbone, actor, critic) and on the detector's apart: the
+    detector's gradients never reach the backbone, so they must not scale the RL step either. Returns both norms."""
+    detector = {id(p) for p in [*agent.predictor.parameters(), *agent.residual_analyzer.parameters()]}
+    rl_params = [p for p in agent.parameters() if id(p) not in detector]
+    detector_params = [p for p in agent.parameters() if id(p) in detector]
+    return (nn.utils.clip_grad_norm_(rl_params, max_grad_norm, foreach=True),
+            nn.utils.clip_grad_norm_(detector_params, max_grad_norm, foreach=True))
 
 
 def evaluate_sequences(agent, unroll, obs_norm, starts, actions, init_state):
@@ -655,13 +689,9 @@ if __name__ == "__main__":
             next_obs_np, reward, terminations, truncations, infos = envs.step(action)
             reward = torch.as_tensor(reward, dtype=torch.float32, device=device)
             idx = np.nonzero(truncations & ~terminations)[0]  # a time-limit cut: bootstrap with V(final_obs)
-            if len(idx) > 0:  # under the episode's own state (an env that also terminated gets no bootstrap)
+            if len(idx) > 0:  # (an env that also terminated gets no bootstrap)
                 final_obs = torch.as_tensor(np.stack(infos["final_obs"][idx]), dtype=torch.float32, device=device)
-                with torch.no_grad():
-                    final_state = (lstm_state[0][:, idx], lstm_state[1][:, idx])
-                    no_start = torch.zeros(len(idx), device=device)
-                    final_features, _ = agent.step_lstm(agent.normalize(final_obs), final_state, no_start)
-                    reward[idx] += args.gamma * agent.get_value(final_features)
+                reward[idx] += truncation_bootstrap(agent, final_obs, lstm_state, idx, args.gamma)
             rewards[step] = reward
             next_obs = torch.as_tensor(next_obs_np, dtype=torch.float32, device=device)
             next_done = np.logical_or(terminations, truncations)
@@ -747,14 +777,9 @@ if __name__ == "__main__":
                 else:
                     v_loss = 0.5 * ((newvalue - b_returns[:, mb]) ** 2).mean()
 
-                # Detection loss (l.22-25): s_hat_t from detach(Phi_{t-1}), t = 1..T-1 of each sequence
-                obs_pred, _, det_logits = agent.detect(features[:-1].detach(), b_obs[1:, mb])
-                has_prev = b_has_prev[1:, mb]
-                num_valid = has_prev.sum().clamp(min=1)
-                focal = focal_loss(det_logits, b_labels[1:, mb], args.focal_alpha, args.focal_gamma)
-                focal = (focal * has_prev).sum() / num_valid
-                pred_loss = (((obs_pred - b_clean_obs[1:, mb]) ** 2).mean(-1) * has_prev).sum() / num_valid
-                detect_loss = focal + args.pred_coef * pred_loss
+                # Detection loss (l.22-25)
+                detect_loss, focal, pred_loss = detection_loss(agent, features, b_obs[:, mb], b_clean_obs[:, mb],
+                                                               b_labels[:, mb], b_has_prev[:, mb], args)
 
                 # l.26
                 loss = pg_loss - args.ent_coef * entropy_loss + v_loss * args.vf_coef + args.lambda_d * detect_loss
@@ -766,7 +791,7 @@ if __name__ == "__main__":
 
                 optimizer.zero_grad()  # l.27
                 loss.backward()
-                nn.utils.clip_grad_norm_(agent.parameters(), args.max_grad_norm, foreach=True)
+                clip_grad_norms(agent, args.max_grad_norm)
                 optimizer.step()
 
             if args.target_kl is not None and approx_kl > args.target_kl:

@@ -55,3 +55,33 @@ def tiny_runs(tmp_path_factory):
 @pytest.fixture(scope="session")
 def tiny_checkpoints(tiny_runs):
     return {name: run[0] for name, run in tiny_runs.items()}
+
+
+def parse_and_check(module, argv, capsys, monkeypatch):
+    """The start of the script's __main__: parse, resume, check the flags and the env. Returns (exit code, stderr)."""
+    monkeypatch.setattr(sys, "argv", [f"{module.__name__}.py", *argv])
+    try:
+        args = module.parse_args()
+        if args.resume:
+            module.load_resume(args.resume)
+        module.check_args(args)
+        if hasattr(module, "check_env"):
+            module.check_env(args.env_id)
+    except SystemExit as e:
+        return e.code, capsys.readouterr().err
+    return 0, capsys.readouterr().err
+
+
+def run_eval_in_process(argv, capsys):
+    """eval.py's main on argv in this process, one worker, no progress bar: (exit code, stdout, stderr)."""
+    import tyro
+
+    import eval as eval_py
+
+    try:
+        eval_py.main(tyro.cli(eval_py.Args, args=[*argv, "--no-progress", "--workers", "1"]))
+        code = 0
+    except SystemExit as e:
+        code = e.code
+    out, err = capsys.readouterr()
+    return code, out, err

@@ -167,3 +167,69 @@ def test_checkpoint_keeps_the_normalization_clip(tmp_path):
     assert checkpoint["clip_obs"] == 5.0 and rebuilt.clip_obs == 5.0
     far = torch.full((1, OBS_DIM), 1e3)
     assert torch.all(rebuilt.normalize(far) == 5.0)
+
+
+def test_the_detection_loss_sets_the_previous_steps_features_against_this_steps_observation():
+    """l.22: s_hat_t = g_phi(Phi_{t-1}); written out step by step, the loss the update takes is this one (and it
+    would not be, were Phi_t fed instead of Phi_{t-1})."""
+    from trident_ppo_lstm import detection_loss
+
+    torch.manual_seed(4)
+    agent, args = Agent(OBS_DIM, ACT_DIM, HIDDEN), Args()
+    features = torch.randn(T, B, HIDDEN, requires_grad=True)
+    seen, clean = torch.randn(T, B, OBS_DIM), torch.randn(T, B, OBS_DIM)
+    labels, has_prev = (torch.rand(T, B) < 0.3).float(), (torch.rand(T, B) < 0.9).float()
+    loss, focal, pred = detection_loss(agent, features, seen, clean, labels, has_prev, args)
+    focal_sum = pred_sum = count = 0.0
+    for t in range(1, T):
+        for b in range(B):
+            if has_prev[t, b]:
+                s_hat = agent.predictor(features[t - 1, b])
+                logit = agent.residual_analyzer(seen[t, b] - s_hat)[0]
+                focal_sum += focal_loss(logit, labels[t, b], args.focal_alpha, args.focal_gamma)
+                pred_sum += ((s_hat - clean[t, b]) ** 2).mean()
+                count += 1
+    torch.testing.assert_close(focal, focal_sum / count)
+    torch.testing.assert_close(pred, pred_sum / count)
+    torch.testing.assert_close(loss, focal + args.pred_coef * pred)
+    loss.backward()
+    assert features.grad is None or not features.grad.any()  # detach(Phi): the detector never pulls the backbone
+
+
+def test_a_truncated_episode_is_bootstrapped_under_its_own_lstm_state():
+    from trident_ppo_lstm import truncation_bootstrap
+
+    agent = Agent(OBS_DIM, ACT_DIM, HIDDEN)
+    state = (torch.randn(1, 4, HIDDEN), torch.randn(1, 4, HIDDEN))
+    final_obs = torch.randn(2, OBS_DIM)
+    idx = np.array([3, 1])
+    bonus = truncation_bootstrap(agent, final_obs, state, idx, 0.99)
+    with torch.no_grad():
+        for row, env in enumerate(idx):
+            own = (state[0][:, env : env + 1], state[1][:, env : env + 1])
+            features, _ = agent.step_lstm(agent.normalize(final_obs[row : row + 1]), own, torch.zeros(1))
+            torch.testing.assert_close(bonus[row], 0.99 * agent.get_value(features)[0])
+        fresh, _ = agent.step_lstm(agent.normalize(final_obs), agent.zero_state(2), torch.zeros(2))
+    assert not torch.allclose(bonus, 0.99 * agent.get_value(fresh))  # a reset state would give other values
+
+
+@pytest.mark.parametrize("name", ["trident_ppo_lstm", "trident_mixture", "ff_ablation"])
+def test_the_detectors_gradients_do_not_scale_the_rl_step(name):
+    """l.27's clip applies to the RL parameters and the detector's apart: a huge detector gradient (a large
+    lambda_d) leaves the RL gradient as it was, and is itself clipped to max_grad_norm."""
+    import importlib
+
+    module = importlib.import_module(name)
+    agent = module.Agent(OBS_DIM, ACT_DIM, HIDDEN)
+    detector = list(agent.detector.parameters()) if name == "ff_ablation" else \
+        [*agent.predictor.parameters(), *agent.residual_analyzer.parameters()]
+    for p in agent.parameters():
+        p.grad = torch.full_like(p, 1e-4)
+    for p in detector:
+        p.grad = torch.full_like(p, 10.0)
+    rl_before = [p.grad.clone() for p in agent.parameters() if all(p is not q for q in detector)]
+    rl_norm, detector_norm = module.clip_grad_norms(agent, 0.5)
+    assert detector_norm > 0.5 > rl_norm
+    rl_after = [p.grad for p in agent.parameters() if all(p is not q for q in detector)]
+    assert all(torch.equal(a, b) for a, b in zip(rl_before, rl_after))
+    torch.testing.assert_close(torch.cat([p.grad.flatten() for p in detector]).norm(), torch.tensor(0.5))

@@ -11,7 +11,7 @@ import torch
 
 import eval as eval_py
 import trident_mixture as mixture
-from conftest import script
+from conftest import parse_and_check, run_eval_in_process, script
 
 OBS_DIM, ACT_DIM, NUM_ENVS = 17, 6, 8
 TINY = ["--num-envs", "2", "--num-steps", "64", "--seq-len", "16", "--num-minibatches", "2", "--update-epochs", "1",
@@ -63,31 +63,26 @@ def test_a_mixed_batch_attacks_each_env_as_it_would_alone():
             torch.testing.assert_close(alone, one(mixed), rtol=0, atol=1e-5)
 
 
-def test_the_adaptive_training_attack_is_eval_pys_adaptive_attack_env_by_env():
-    """Batched with pgd in the shared backward, each env gets what eval.py's adaptive attack gives it alone from the
-    same random start: pgd on V minus the detector penalty, the lowest-V iterate the detector does not flag."""
+def test_the_adaptive_training_attack_keeps_a_quiet_iterate_and_is_pgd_where_there_is_no_previous_step():
+    """Batched with pgd in the shared backward: at an episode's first step (no Phi_{t-1}) adaptive is pgd from the
+    same random start; elsewhere it keeps an iterate the detector does not flag (logit <= 0) wherever one exists,
+    the lowest-V such iterate: never a flagged one when a quiet one was seen."""
     agent, obs, state, _ = live_agent()
     start = torch.tensor([0.0, 0, 0, 1, 0, 0, 0, 0])  # env 3 is at an episode's first step: no Phi_{t-1}, pgd
     prev_features = torch.randn(NUM_ENVS, 32) * 2
     radius = torch.full((NUM_ENVS, OBS_DIM), 0.3)
-    kinds = ["adaptive"] * 6 + ["pgd", "none"]
-    draws = [torch.rand((1, OBS_DIM), generator=torch.Generator().manual_seed(100 + i)) * 2 - 1 for i in range(7)]
-    mixed = mixture.perturb(agent, obs, state, start, radius, kinds, 10, FixedStart(torch.cat(draws).double().numpy()),
-                            prev_features, kappa=1.0)
-    kept_a_quiet_iterate = 0
-    for i in range(7):
-        one = lambda t: t[i : i + 1]  # noqa: E731
-        alone = eval_py.attack_observation(kinds[i], agent, one(obs), (state[0][:, i : i + 1], state[1][:, i : i + 1]),
-                                           one(start), one(radius), steps=10,
-                                           generator=torch.Generator().manual_seed(100 + i),
-                                           prev_features=one(prev_features) if kinds[i] == "adaptive" and not start[i]
-                                           else None, threshold=0.0, kappa=1.0)
-        torch.testing.assert_close(one(mixed), alone, rtol=0, atol=1e-5)
-        if kinds[i] == "adaptive" and not start[i]:
-            with torch.no_grad():
-                kept_a_quiet_iterate += int(agent.detect(one(prev_features), agent.normalize(alone))[2] <= 0)
-    assert kept_a_quiet_iterate > 0  # the detector's side of the attack was exercised
-    assert torch.equal(mixed[7], obs[7]) and torch.all((mixed - obs).abs() <= radius + 1e-6)
+    draws = torch.rand((NUM_ENVS, OBS_DIM), generator=torch.Generator().manual_seed(100)) * 2 - 1
+    adaptive = mixture.perturb(agent, obs, state, start, radius, ["adaptive"] * NUM_ENVS, 10,
+                               FixedStart(draws.double().numpy()), prev_features, kappa=1.0)
+    pgd = mixture.perturb(agent, obs, state, start, radius, ["pgd"] * NUM_ENVS, 10, FixedStart(draws.double().numpy()))
+    torch.testing.assert_close(adaptive[3], pgd[3], rtol=0, atol=1e-5)
+    with torch.no_grad():
+        logits = agent.detect(prev_features, agent.normalize(adaptive))[2]
+        pgd_logits = agent.detect(prev_features, agent.normalize(pgd))[2]
+    watched = start == 0
+    assert torch.all(logits[watched & (pgd_logits <= 0)] <= 1e-6)  # pgd's last iterate was quiet: so is its pick
+    assert (logits[watched] <= 0).sum() >= (pgd_logits[watched] <= 0).sum()
+    assert torch.all((adaptive - obs).abs() <= radius + 1e-6)
 
 
 class FixedStart:
@@ -167,11 +162,11 @@ def test_the_mixture_trains_on_other_draws_than_the_paper(tmp_path):
     (["--attacks", "fgsm", "cw"], "--attacks"),
     (["--kappa", "-1"], "--kappa must be a finite number >= 0"),
 ])
-def test_bad_mixture_flags_are_refused_in_one_line(flags, message, tmp_path):
-    result = subprocess.run([sys.executable, script("trident_mixture.py"), *flags], cwd=tmp_path, capture_output=True,
-                            text=True, timeout=120)
-    assert result.returncode == 2 and message in result.stderr, result.stderr
-    assert "Traceback" not in result.stderr and len(result.stderr.strip().splitlines()) == 1
+def test_bad_mixture_flags_are_refused_in_one_line(flags, message, tmp_path, capsys, monkeypatch):
+    monkeypatch.chdir(tmp_path)
+    code, err = parse_and_check(mixture, flags, capsys, monkeypatch)
+    assert code == 2 and message in err, err
+    assert "Traceback" not in err and len(err.strip().splitlines()) == 1
 
 
 # ---- eval.py --correct ----
@@ -190,23 +185,24 @@ def test_project_repairs_into_the_eps_ball_around_what_arrived_and_predict_takes
     assert torch.equal(eval_py.repair("project", agent, near, obs_norm, radius), near)
 
 
-@pytest.fixture(scope="module")
-def trident_checkpoint(tmp_path_factory):
-    cwd = tmp_path_factory.mktemp("train")
-    subprocess.run([sys.executable, script("trident_mixture.py"), *TINY, "--total-timesteps", "128", "--hidden",
-                    "16"], cwd=cwd, capture_output=True, timeout=300, check=True)
-    (path,) = glob.glob(str(cwd / "runs" / "*" / "trident.pt"))
-    return path
+@pytest.fixture
+def trident_checkpoint(tiny_checkpoints):
+    return tiny_checkpoints["trident_mixture"]
 
 
 def test_a_step_is_repaired_exactly_where_the_detector_flags_it(trident_checkpoint):
     agent, _ = eval_py.load(trident_checkpoint)
-    run = lambda correct, threshold: eval_py.run_episodes(  # noqa: E731
-        agent, "HalfCheetah-v5", "fgsm", 1, 7, 0.15, 0.3, "raw", threshold=threshold, progress=False, correct=correct)
+    radius = eval_py.attack_scale(agent, 0.15, None, "raw")[0]
+
+    def run(correct, threshold):
+        setting = eval_py.Setting("HalfCheetah-v5", "fgsm", 7, radius, 0.3, threshold=threshold, correct=correct,
+                                  repair_radius=radius, max_steps=200)
+        return eval_py.run_episodes(agent, setting, 1, progress=False)
+
     (plain,), (never,) = run("none", 0.0), run("project", float("inf"))
     assert never["corrected"] == 0 and never["ret"] == plain["ret"] and never["logits"] == plain["logits"]
     (always,) = run("project", -float("inf"))
-    assert always["corrected"] == len(always["logits"]) == 999  # every step but the first (no Phi_{t-1} there)
+    assert always["corrected"] == len(always["logits"]) == 199  # every step but the first (no Phi_{t-1} there)
     assert always["ret"] != plain["ret"]
     threshold = float(np.median(plain["logits"]))
     (half,) = run("predict", threshold)
@@ -215,19 +211,35 @@ def test_a_step_is_repaired_exactly_where_the_detector_flags_it(trident_checkpoi
     assert half["corrected"] == sum(logit > threshold for logit in half["logits"])
 
 
-def test_correct_reports_the_repaired_steps_and_refuses_a_detector_without_a_prediction(trident_checkpoint, tmp_path):
+def test_correct_reports_the_repaired_steps_and_refuses_a_detector_without_a_prediction(trident_checkpoint, tmp_path,
+                                                                                         capsys):
     out = tmp_path / "eval.json"
-    result = subprocess.run([sys.executable, script("eval.py"), trident_checkpoint, "--episodes", "1", "--attack",
-                             "fgsm", "--calibration-episodes", "1", "--correct", "project", "--json", str(out),
-                             "--no-progress"], capture_output=True, text=True, timeout=300)
-    assert result.returncode == 0, result.stderr
+    code, _, err = run_eval_in_process([trident_checkpoint, "--episodes", "1", "--max-steps", "200", "--attack", "fgsm",
+                                        "--calibration-episodes", "1", "--correct", "project", "--json", str(out)],
+                                       capsys)
+    assert code == 0, err
     (row,) = json.loads(out.read_text())["checkpoints"][0]["results"]
-    assert row["correct"] == "project" and 0 < row["corrected_steps"] <= 999
+    assert row["correct"] == "project" and 0 < row["corrected_steps"] <= 199
+    assert row["repair_eps"] == 0.15  # the training eps, not the attacker's
     ff = script("results/checkpoints/paper_ff_ablation_seed1_2M.pt")  # its detector classifies s_t, predicts nothing
-    refused = subprocess.run([sys.executable, script("eval.py"), ff, "--correct", "predict"], capture_output=True,
-                             text=True, timeout=120)
-    assert refused.returncode == 2 and "no detector that predicts" in refused.stderr
-    assert len(refused.stderr.strip().splitlines()) == 1
+    code, _, err = run_eval_in_process([ff, "--correct", "predict"], capsys)
+    assert code == 2 and "no detector that predicts" in err
+    assert len(err.strip().splitlines()) == 1
+
+
+def test_the_repair_ball_is_the_training_eps_whatever_the_attacker_uses(trident_checkpoint, tmp_path, capsys):
+    """In an eps sweep the defender does not know the attacker's eps: --correct project keeps the training eps
+    (or --repair-eps), so a row at eps 0.3 repairs inside a 0.15 ball."""
+    rows = {}
+    for flags in ([], ["--repair-eps", "0.3"]):
+        out = tmp_path / f"repair{len(flags)}.json"
+        code, _, err = run_eval_in_process([trident_checkpoint, "--episodes", "1", "--max-steps", "100", "--attack",
+                                            "fgsm", "--eps", "0.3", "--calibration-episodes", "1", "--correct",
+                                            "project", "--json", str(out), *flags], capsys)
+        assert code == 0, err
+        (rows[bool(flags)],) = json.loads(out.read_text())["checkpoints"][0]["results"]
+    assert rows[False]["repair_eps"] == 0.15 and rows[True]["repair_eps"] == 0.3
+    assert rows[False]["returns"] != rows[True]["returns"]  # the ball changes what the agent acts on
 
 
 def test_the_lstm_cell_the_inner_attack_steps_use_is_the_agents_lstm():
@@ -239,7 +251,8 @@ def test_the_lstm_cell_the_inner_attack_steps_use_is_the_agents_lstm():
                                    atol=1e-6)
 
 
-def test_the_detector_table_sets_each_repair_beside_the_same_episodes_unrepaired(trident_checkpoint, tmp_path):
+def test_the_detector_table_sets_each_repair_beside_the_same_episodes_unrepaired(trident_checkpoint, tmp_path,
+                                                                                      capsys):
     sys.path.insert(0, script("experiments"))
     import detector_table
 
@@ -249,9 +262,9 @@ def test_the_detector_table_sets_each_repair_beside_the_same_episodes_unrepaired
                          ("noisecal", ["--attack", "fgsm", "gaussian", "--episodes", "1", "--calibration-noise"]),
                          ("strong", ["--attack", "adaptive", "--episodes", "2"]),
                          ("project_adaptive", ["--attack", "adaptive", "--episodes", "1", "--correct", "project"])):
-        subprocess.run([sys.executable, script("eval.py"), trident_checkpoint, *flags, "--calibration-episodes", "1",
-                        "--json", str(job / f"eval_{label}.json"), "--no-progress"], check=True, capture_output=True,
-                       timeout=300)
+        code, _, err = run_eval_in_process([trident_checkpoint, *flags, "--calibration-episodes", "1", "--max-steps",
+                                            "100", "--json", str(job / f"eval_{label}.json")], capsys)
+        assert code == 0, err
     table = detector_table.main(detector_table.Args(jobs=[str(job)], out=str(tmp_path / "table")))
     (model,), (arm,) = table["models"], table["arms"]
     main = {r["attack"]: r for r in json.loads((job / "eval_main.json").read_text())["checkpoints"][0]["results"]}
@@ -271,16 +284,17 @@ def test_the_detector_table_sets_each_repair_beside_the_same_episodes_unrepaired
     assert "| job | fgsm | 3 |" in (tmp_path / "table.md").read_text()  # a folder without job.json: its name
 
 
-def test_the_detector_table_averages_an_arm_over_its_seeds_and_counts_those_missing(trident_checkpoint, tmp_path):
+def test_the_detector_table_averages_an_arm_over_its_seeds_and_counts_those_missing(trident_checkpoint, tmp_path,
+                                                                                        capsys):
     sys.path.insert(0, script("experiments"))
     import detector_table
 
     first, second = tmp_path / "arm__seed1", tmp_path / "arm__seed2"  # job folders not yet complete: no job.json
     for label, flags in (("main", ["--attack", "fgsm", "none", "--episodes", "2"]),
                          ("noisecal", ["--attack", "fgsm", "--episodes", "1", "--calibration-noise"])):
-        subprocess.run([sys.executable, script("eval.py"), trident_checkpoint, *flags, "--calibration-episodes", "1",
-                        "--json", str(first / f"eval_{label}.json"), "--no-progress"], check=True, capture_output=True,
-                       timeout=300)
+        code, _, err = run_eval_in_process([trident_checkpoint, *flags, "--calibration-episodes", "1", "--max-steps",
+                                            "100", "--json", str(first / f"eval_{label}.json")], capsys)
+        assert code == 0, err
     second.mkdir()
     (second / "eval_main.json").write_text((first / "eval_main.json").read_text())  # seed 2: no noisecal
     (arm,) = detector_table.main(detector_table.Args(jobs=[str(first), str(second)], out=str(tmp_path / "t")))["arms"]

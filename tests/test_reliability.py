@@ -13,7 +13,7 @@ from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
 
 import eval as eval_py
-from conftest import script
+from conftest import parse_and_check, script
 
 TRIDENT_FAMILY = ["trident_ppo_lstm", "nodetect_ablation", "ff_ablation", "trident_mixture"]
 FF_TINY = ["--num-envs", "2", "--num-steps", "64", "--num-minibatches", "2", "--update-epochs", "1"]
@@ -43,8 +43,8 @@ def checkpoint_step(path):
         return -1
 
 
-@pytest.mark.parametrize("name", TRIDENT_FAMILY + ["sb3_baseline"])
-def test_a_run_killed_mid_iteration_resumes_and_finishes_at_the_requested_step(name, tmp_path):
+@pytest.mark.parametrize("name", ["trident_ppo_lstm", "sb3_baseline"])  # the copies share the main script's resume
+def test_a_run_killed_mid_iteration_resumes_and_finishes_at_the_requested_step(name, tmp_path):  # (test_scripts.py)
     """SIGKILL while training, once a checkpoint past a few intervals exists; --resume then finishes the run, in
     the same folder, having lost at most one checkpoint interval, with each step logged once."""
     sb3 = name == "sb3_baseline"
@@ -75,40 +75,39 @@ def test_a_run_killed_mid_iteration_resumes_and_finishes_at_the_requested_step(n
 
 @pytest.mark.parametrize("name", TRIDENT_FAMILY + ["sb3_baseline"])
 @pytest.mark.parametrize("content", [b"", b"PK\x03\x04 not really a zip", b"\x80\x02}q\x00."])
-def test_a_corrupt_or_truncated_checkpoint_is_refused_in_one_line(name, content, tmp_path):
+def test_a_corrupt_or_truncated_checkpoint_is_refused_in_one_line(name, content, tmp_path, capsys, monkeypatch):
     (tmp_path / "bad.pt").write_bytes(content)
-    result = subprocess.run([sys.executable, script(f"{name}.py"), "--resume", str(tmp_path / "bad.pt")], cwd=tmp_path,
-                            capture_output=True, text=True, timeout=120)
-    assert result.returncode == 2 and "--resume" in result.stderr and "Traceback" not in result.stderr
-    assert len(result.stderr.strip().splitlines()) == 1 and not (tmp_path / "runs").exists()
+    monkeypatch.chdir(tmp_path)
+    code, err = parse_and_check(importlib.import_module(name), ["--resume", str(tmp_path / "bad.pt")], capsys,
+                                monkeypatch)
+    assert code == 2 and "--resume" in err and "Traceback" not in err
+    assert len(err.strip().splitlines()) == 1 and not (tmp_path / "runs").exists()
 
 
-def test_a_truncated_real_checkpoint_is_refused_and_left_as_it_is(tmp_path):
-    subprocess.run([sys.executable, script("trident_ppo_lstm.py"), *TINY["trident_ppo_lstm"], "--total-timesteps",
-                    "128"], cwd=tmp_path, capture_output=True, timeout=300, check=True)
-    (path,) = glob.glob(str(tmp_path / "runs" / "*" / "trident.pt"))
-    data = open(path, "rb").read()
+def test_a_truncated_real_checkpoint_is_refused_and_left_as_it_is(tiny_checkpoints, tmp_path, capsys, monkeypatch):
+    data = open(tiny_checkpoints["trident_ppo_lstm"], "rb").read()
+    path = str(tmp_path / "trident.pt")
     open(path, "wb").write(data[: len(data) // 2])
-    result = subprocess.run([sys.executable, script("trident_ppo_lstm.py"), "--resume", path], cwd=tmp_path,
-                            capture_output=True, text=True, timeout=120)
-    assert result.returncode == 2 and "not a readable checkpoint" in result.stderr
+    code, err = parse_and_check(importlib.import_module("trident_ppo_lstm"), ["--resume", path], capsys, monkeypatch)
+    assert code == 2 and "not a readable checkpoint" in err
     assert open(path, "rb").read() == data[: len(data) // 2]
 
 
 @pytest.mark.parametrize("name, accel", [("trident_ppo_lstm", "off"), ("trident_ppo_lstm", "auto"),
-                                         ("nodetect_ablation", "off"), ("nodetect_ablation", "auto"),
-                                         ("ff_ablation", None)])
+                                         ("ff_ablation", None)])  # ff: its own update (flat minibatches)
 def test_the_same_seed_gives_the_same_losses(name, accel, tmp_path):
+    flags = [*TINY[name], "--total-timesteps", "512", "--no-save-model", "--seed", "3", "--threads", "1"]
+    if accel:  # ff_ablation has no accelerator
+        flags += ["--accel", accel]
+    procs = []
+    for k in range(2):  # the two runs side by side, one thread each
+        (tmp_path / str(k)).mkdir()
+        procs.append(subprocess.Popen([sys.executable, script(f"{name}.py"), *flags], cwd=tmp_path / str(k),
+                                      stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL))
     runs = []
-    for k in range(2):
-        cwd = tmp_path / str(k)
-        cwd.mkdir()
-        flags = [*TINY[name], "--total-timesteps", "512", "--no-save-model", "--seed", "3"]
-        if accel:  # ff_ablation has no accelerator
-            flags += ["--accel", accel]
-        subprocess.run([sys.executable, script(f"{name}.py"), *flags], cwd=cwd, capture_output=True, timeout=300,
-                       check=True)
-        (run_dir,) = glob.glob(str(cwd / "runs" / "*"))
+    for k, proc in enumerate(procs):
+        assert proc.wait(timeout=300) == 0
+        (run_dir,) = glob.glob(str(tmp_path / str(k) / "runs" / "*"))
         runs.append({tag: scalars(run_dir, tag) for tag in ("losses/value_loss", "losses/policy_loss",
                                                             "losses/approx_kl", "losses/explained_variance")})
     assert len(runs[0]["losses/value_loss"]) == 4
@@ -144,21 +143,6 @@ NEGATIVE = st.floats(max_value=-1e-6, allow_nan=False, allow_infinity=False).map
 BAD_COUNTS = st.one_of(st.integers(max_value=0).map(str), st.sampled_from(["1.5", "abc", "", "nan", "1e3x"]))
 
 
-def parse_and_check(module, argv, capsys, monkeypatch):
-    """The start of the script's __main__: parse, resume, check the flags and the env. Returns (exit code, stderr)."""
-    monkeypatch.setattr(sys, "argv", [f"{module.__name__}.py", *argv])
-    try:
-        args = module.parse_args()
-        if args.resume:
-            module.load_resume(args.resume)
-        module.check_args(args)
-        if hasattr(module, "check_env"):
-            module.check_env(args.env_id)
-    except SystemExit as e:
-        return e.code, capsys.readouterr().err
-    return 0, capsys.readouterr().err
-
-
 BAD_ENV_IDS = st.one_of(st.sampled_from(["CartPole-v1", "NoSuchEnv-v0", "", "FrozenLake-v1", "Taxi-v3", "a:b"]),
                         st.text(alphabet="abcXYZ-_0123456789", min_size=1, max_size=12).map(lambda s: f"Fuzz{s}"))
 BAD_CHOICES = st.tuples(st.sampled_from(["--no-such-flag", "--attack-space", "--tbptt-init", "--accel"]),
@@ -189,13 +173,9 @@ def test_bad_flags_of_the_sb3_baseline_get_one_line_and_exit_2(flag_value, capsy
     assert not os.path.exists(tmp_path / "runs")
 
 
-@pytest.fixture(scope="module")
-def real_checkpoint(tmp_path_factory):
-    cwd = tmp_path_factory.mktemp("train")
-    subprocess.run([sys.executable, script("trident_ppo_lstm.py"), *TINY["trident_ppo_lstm"], "--total-timesteps",
-                    "128", "--hidden", "16"], cwd=cwd, capture_output=True, timeout=300, check=True)
-    (path,) = glob.glob(str(cwd / "runs" / "*" / "trident.pt"))
-    return path
+@pytest.fixture
+def real_checkpoint(tiny_checkpoints):
+    return tiny_checkpoints["trident_ppo_lstm"]
 
 
 def corruptions():
@@ -260,11 +240,8 @@ def test_eval_refuses_every_damaged_checkpoint_in_one_line(real_checkpoint, corr
     (lambda c: c["state_dict"].pop("critic.0.weight"), "does not fit this agent"),
     (lambda c: c["resume"].pop("optimizer"), "does not fit this agent"),
 ])
-def test_a_readable_checkpoint_that_does_not_fit_is_refused_in_one_line(edit, message, tmp_path):
-    subprocess.run([sys.executable, script("trident_ppo_lstm.py"), *TINY["trident_ppo_lstm"], "--total-timesteps",
-                    "128"], cwd=tmp_path, capture_output=True, timeout=300, check=True)
-    (path,) = glob.glob(str(tmp_path / "runs" / "*" / "trident.pt"))
-    checkpoint = torch.load(path, weights_only=True)
+def test_a_readable_checkpoint_that_does_not_fit_is_refused_in_one_line(edit, message, tiny_checkpoints, tmp_path):
+    checkpoint = torch.load(tiny_checkpoints["trident_ppo_lstm"], weights_only=True)
     edit(checkpoint)
     torch.save(checkpoint, tmp_path / "edited.pt")
     result = subprocess.run([sys.executable, script("trident_ppo_lstm.py"), "--resume", str(tmp_path / "edited.pt")],

@@ -2,13 +2,16 @@
 import glob
 import importlib
 import json
+import shutil
 import subprocess
 import sys
 
 import pytest
 import torch
+import tyro
 
-from conftest import script
+import eval as eval_py
+from conftest import parse_and_check, script
 
 TRIDENT_FAMILY = ["trident_ppo_lstm", "nodetect_ablation", "ff_ablation"]
 SCRIPTS = TRIDENT_FAMILY + ["trident_mixture", "sb3_baseline"]
@@ -62,46 +65,48 @@ def test_gae_is_the_main_scripts(name):
         assert torch.equal(a, b)
 
 
-def train_tiny(name, cwd):
-    result = subprocess.run([sys.executable, script(f"{name}.py"), *TINY[name]], cwd=cwd, capture_output=True,
-                            text=True, timeout=600)
-    assert result.returncode == 0, result.stderr
-    (checkpoint,) = glob.glob(str(cwd / "runs" / "*" / "*.pt"))
-    return checkpoint, result
+def evaluate_in_process(argv, capsys):
+    try:
+        eval_py.main(tyro.cli(eval_py.Args, args=[*argv, "--no-progress", "--workers", "1"]))
+        code = 0
+    except SystemExit as e:
+        code = e.code
+    out, err = capsys.readouterr()
+    return code, err
 
 
 @pytest.mark.parametrize("name", SCRIPTS)
-def test_a_tiny_run_writes_a_checkpoint_that_eval_evaluates(name, tmp_path):
-    checkpoint, result = train_tiny(name, tmp_path)
+def test_a_tiny_run_writes_a_checkpoint_that_eval_evaluates(name, tiny_runs, tmp_path, capsys):
+    checkpoint, stderr, run_dir = tiny_runs[name]
     raw = torch.load(checkpoint, weights_only=True)  # data, never code
     assert raw["algo"] == name and raw["env_id"] == "HalfCheetah-v5" and raw["global_step"] >= 512
-    accel_lines = [line for line in result.stderr.splitlines() if line.startswith("accel:")]
+    accel_lines = [line for line in stderr.splitlines() if line.startswith("accel:")]
     if name in ("trident_ppo_lstm", "nodetect_ablation"):  # the accelerator's check passes on both
-        assert accel_lines and ("using the C rollout step" in accel_lines[0] or "cannot be built" in accel_lines[0])
+        expected = ("accel: using the C rollout step and the fused unroll, checked equal to the script's code on "
+                    "this agent (--accel off: never)") if shutil.which("gcc") else "cannot be built"
+        assert len(accel_lines) == 1 and expected in accel_lines[0], accel_lines
     elif name == "trident_mixture":  # its rollout step is its own: the fused unroll at most
         assert accel_lines == ["accel: using the fused unroll, checked equal to the script's on this agent (--accel "
                                "off: never)"]
     else:
         assert not accel_lines
     out = tmp_path / "eval.json"
-    evaluated = subprocess.run([sys.executable, script("eval.py"), checkpoint, "--episodes", "1", "--attack", "fgsm",
-                                "none", "--calibration-episodes", "1", "--json", str(out), "--no-progress"],
-                               cwd=tmp_path, capture_output=True, text=True, timeout=600)
-    assert evaluated.returncode == 0, evaluated.stderr
+    code, err = evaluate_in_process([checkpoint, "--episodes", "1", "--max-steps", "50", "--attack", "fgsm", "none",
+                                     "--calibration-episodes", "1", "--json", str(out)], capsys)
+    assert code == 0, err
     (entry,) = json.loads(out.read_text())["checkpoints"]
-    assert entry["algo"] == name and [r["lengths"] for r in entry["results"]] == [[1000], [1000]]
+    assert entry["algo"] == name and [r["lengths"] for r in entry["results"]] == [[50], [50]]
     has_detector = name in ("trident_ppo_lstm", "ff_ablation", "trident_mixture")
     assert all((r["detection"] is not None) == has_detector for r in entry["results"])
     assert (entry["calibrated_threshold"] is not None) == has_detector
     if has_detector:
         assert entry["results"][0]["detection"]["attacked_steps"] > 0
     if name == "sb3_baseline":  # SB3's own files beside ours, for SB3 users
-        run_dir = glob.glob(str(tmp_path / "runs" / "*"))[0]
         assert glob.glob(run_dir + "/model.zip") and glob.glob(run_dir + "/vecnormalize.pkl")
         assert glob.glob(run_dir + "/events.out.tfevents.*")
 
 
-def test_the_sb3_agent_acts_as_sb3_predicts(tmp_path):
+def test_the_sb3_agent_acts_as_sb3_predicts(tiny_runs):
     """eval.py's view of the SB3 policy (normalization, mean action, value) is SB3's own."""
     from stable_baselines3 import PPO
     from stable_baselines3.common.vec_env import DummyVecEnv, VecNormalize
@@ -109,8 +114,7 @@ def test_the_sb3_agent_acts_as_sb3_predicts(tmp_path):
     import gymnasium as gym
     from sb3_baseline import load_agent
 
-    checkpoint, _ = train_tiny("sb3_baseline", tmp_path)
-    run_dir = glob.glob(str(tmp_path / "runs" / "*"))[0]
+    checkpoint, _, run_dir = tiny_runs["sb3_baseline"]
     agent, _ = load_agent(checkpoint)
     model = PPO.load(run_dir + "/model.zip", device="cpu")
     vec = VecNormalize.load(run_dir + "/vecnormalize.pkl", DummyVecEnv([lambda: gym.make("HalfCheetah-v5")]))
@@ -131,23 +135,39 @@ def test_the_sb3_agent_acts_as_sb3_predicts(tmp_path):
     (["--env-id", "CartPole-v1"], "is not a Box"),
     (["--env-id", "NoSuchEnv-v0"], "cannot be made"),
 ])
-def test_bad_flags_are_refused_in_one_line(name, flags, message, tmp_path):
-    result = subprocess.run([sys.executable, script(f"{name}.py"), *flags], cwd=tmp_path, capture_output=True,
-                            text=True, timeout=120)
-    assert result.returncode == 2 and message in result.stderr, result.stderr
-    assert "Traceback" not in result.stderr and len(result.stderr.strip().splitlines()) == 1
+def test_bad_flags_are_refused_in_one_line(name, flags, message, tmp_path, capsys, monkeypatch):
+    """In this process, the start of each script's __main__ (parse, check flags, check env); the command line
+    itself is tested once per script below."""
+    monkeypatch.chdir(tmp_path)
+    code, err = parse_and_check(importlib.import_module(name), flags, capsys, monkeypatch)
+    assert code == 2 and message in err, err
+    assert "Traceback" not in err and len(err.strip().splitlines()) == 1
     assert not (tmp_path / "runs").exists()
 
 
+def test_the_copies_keep_the_main_scripts_checkpoint_and_resume_code():
+    """The kill-and-resume tests run on the main script and SB3: that covers the copies as long as their checkpoint
+    and resume functions are the main script's, byte for byte."""
+    import inspect
+
+    main = importlib.import_module("trident_ppo_lstm")
+    for name in TRIDENT_FAMILY[1:] + ["trident_mixture"]:
+        module = importlib.import_module(name)
+        for function in ("save_checkpoint", "resume_state", "restore_state", "load_resume", "compute_gae",
+                         "truncation_bootstrap"):
+            own = inspect.getsource(getattr(module, function))
+            assert own == inspect.getsource(getattr(main, function)), (name, function)
+
+
 @pytest.mark.parametrize("name", TRIDENT_FAMILY + ["trident_mixture"])
-def test_eps_out_of_range_is_refused(name, tmp_path):
+def test_eps_out_of_range_is_refused_on_the_command_line(name, tmp_path):
     result = subprocess.run([sys.executable, script(f"{name}.py"), "--eps", "inf"], cwd=tmp_path, capture_output=True,
                             text=True, timeout=120)
     assert result.returncode == 2 and "--eps must be a finite number >= 0" in result.stderr
 
 
 @pytest.mark.parametrize("env_id", ["Hopper-v5", "Walker2d-v5", "Ant-v5"])
-def test_a_terminating_mujoco_task_trains_and_evaluates_episodes_that_end_early(env_id, tmp_path):
+def test_a_terminating_mujoco_task_trains_and_evaluates_episodes_that_end_early(env_id, tmp_path, capsys):
     """Hopper, Walker2d and Ant end an episode when the body falls: the rollout then starts the next episode with
     no bootstrap (test_gae.py), and eval.py scores each episode to its own end."""
     result = subprocess.run([sys.executable, script("trident_ppo_lstm.py"), *TINY["trident_ppo_lstm"], "--env-id",
@@ -155,12 +175,12 @@ def test_a_terminating_mujoco_task_trains_and_evaluates_episodes_that_end_early(
     assert result.returncode == 0, result.stderr
     (checkpoint,) = glob.glob(str(tmp_path / "runs" / "*" / "trident.pt"))
     out = tmp_path / "eval.json"
-    evaluated = subprocess.run([sys.executable, script("eval.py"), checkpoint, "--episodes", "4", "--attack", "none",
-                                "--calibration-episodes", "1", "--json", str(out), "--no-progress"], cwd=tmp_path,
-                               capture_output=True, text=True, timeout=600)
-    assert evaluated.returncode == 0, evaluated.stderr
+    max_steps = 1000 if env_id != "Ant-v5" else 100  # an untrained Ant rarely falls: cut it short
+    code, err = evaluate_in_process([checkpoint, "--episodes", "4", "--attack", "none", "--calibration-episodes", "1",
+                                     "--max-steps", str(max_steps), "--json", str(out)], capsys)
+    assert code == 0, err
     (row,) = json.loads(out.read_text())["checkpoints"][0]["results"]
-    assert row["episodes"] == 4 and all(1 <= n <= 1000 for n in row["lengths"])
+    assert row["episodes"] == 4 and all(1 <= n <= max_steps for n in row["lengths"])
     if env_id != "Ant-v5":  # an untrained hopper or walker falls within the first few hundred steps
         assert max(row["lengths"]) < 1000
     assert sum(row["lengths"]) - 4 == row["detection"]["steps"]  # every step but each episode's first is scored
