@@ -10,13 +10,13 @@ import sys
 import pytest
 import torch
 
-from conftest import ROOT, script
+from conftest import ROOT, parse_and_check, script
 
 TINY = ["--num-envs", "2", "--num-steps", "64", "--seq-len", "16", "--num-minibatches", "2", "--update-epochs", "2"]
 
 
 def run(args, cwd, timeout=300):
-    command = [sys.executable, script("trident_ppo_lstm.py"), *args]
+    command = [sys.executable, script("trident_ppo_lstm.py"), *args, "--threads", "1"]  # 1: robust to a busy machine
     return subprocess.run(command, cwd=cwd, capture_output=True, text=True, timeout=timeout)
 
 
@@ -46,12 +46,14 @@ def test_smoke_run_writes_a_checkpoint_and_tensorboard_events(tmp_path):
         (["--env-id", "CartPole-v1"], "is not a Box"),
     ],
 )
-def test_bad_flag_exits_nonzero_with_one_line(tmp_path, flags, message):
-    result = run(flags, tmp_path, timeout=120)
-    assert result.returncode != 0
-    assert message in result.stderr
-    assert "Traceback" not in result.stderr
-    assert len(result.stderr.strip().splitlines()) == 1
+def test_bad_flag_exits_nonzero_with_one_line(tmp_path, flags, message, capsys, monkeypatch):
+    """The start of __main__ in this process (test_scripts.py runs the command line itself once per script)."""
+    import trident_ppo_lstm
+
+    monkeypatch.chdir(tmp_path)
+    code, err = parse_and_check(trident_ppo_lstm, flags, capsys, monkeypatch)
+    assert code == 2 and message in err
+    assert "Traceback" not in err and len(err.strip().splitlines()) == 1
     assert not (tmp_path / "runs").exists()
 
 

@@ -18,8 +18,8 @@ import sweep  # noqa: E402
 
 TINY = ["num-envs=2", "num-steps=512", "seq-len=16", "num-minibatches=2", "update-epochs=1", "total-timesteps=2048"]
 TINY_FF = ["num-envs=2", "num-steps=512", "num-minibatches=2", "update-epochs=1", "total-timesteps=2048"]
-EVALS = ["quick=--attack fgsm none --episodes 2 --calibration-episodes 1",
-         "grid=--attack fgsm --episodes 1 --calibration-episodes 1 --eps 0.05 0.15"]
+EVALS = ["quick=--attack fgsm none --episodes 2 --calibration-episodes 1 --max-steps 100",
+         "grid=--attack fgsm --episodes 1 --calibration-episodes 1 --eps 0.05 0.15 --max-steps 100"]
 
 
 def jobs(results, name, scripts, grid, seeds=(1, 2), evals=EVALS):
@@ -32,7 +32,10 @@ def tiny_sweep(tmp_path_factory):
     """Two arms (TRIDENT, FF ablation) x two seeds, trained and evaluated for real through run_job."""
     results = tmp_path_factory.mktemp("sweeps")
     todo = jobs(results, "tiny", ["trident_ppo_lstm.py"], TINY) + jobs(results, "tiny", ["ff_ablation.py"], TINY_FF)
-    reports = [sweep.run_job(job) for job in todo]
+    from concurrent.futures import ThreadPoolExecutor
+
+    with ThreadPoolExecutor(2) as pool:  # two jobs at a time, as the sweep runs here (each job is a subprocess)
+        reports = list(pool.map(sweep.run_job, todo))
     assert [r["status"] for r in reports] == ["complete"] * 4, reports
     return results / "tiny", todo
 
@@ -78,7 +81,8 @@ def test_a_new_evaluation_label_runs_only_that_evaluation(tiny_sweep):
     _, todo = tiny_sweep
     folder = Path(todo[0]["folder"])
     before = {name: (folder / name).read_text() for name in ("train.log", "eval_quick.json", "eval_grid.json")}
-    job = dict(todo[0], evals=todo[0]["evals"] + sweep.parse_evals(["extra=--attack random --episodes 1"]))
+    extra = sweep.parse_evals(["extra=--attack random --episodes 1 --max-steps 50"])
+    job = dict(todo[0], evals=todo[0]["evals"] + extra)
     assert not sweep.complete(job) and sweep.complete(todo[0])
     assert sweep.run_job(job)["status"] == "complete"
     assert {name: (folder / name).read_text() for name in before} == before

@@ -16,7 +16,7 @@ import eval as eval_py
 from conftest import parse_and_check, script
 
 TRIDENT_FAMILY = ["trident_ppo_lstm", "nodetect_ablation", "ff_ablation", "trident_mixture"]
-FF_TINY = ["--num-envs", "2", "--num-steps", "64", "--num-minibatches", "2", "--update-epochs", "1"]
+FF_TINY = ["--num-envs", "2", "--num-steps", "64", "--num-minibatches", "2", "--update-epochs", "1", "--threads", "1"]
 TINY = {
     "trident_ppo_lstm": [*FF_TINY, "--seq-len", "16"],
     "nodetect_ablation": [*FF_TINY, "--seq-len", "16"],
@@ -96,7 +96,7 @@ def test_a_truncated_real_checkpoint_is_refused_and_left_as_it_is(tiny_checkpoin
 @pytest.mark.parametrize("name, accel", [("trident_ppo_lstm", "off"), ("trident_ppo_lstm", "auto"),
                                          ("ff_ablation", None)])  # ff: its own update (flat minibatches)
 def test_the_same_seed_gives_the_same_losses(name, accel, tmp_path):
-    flags = [*TINY[name], "--total-timesteps", "512", "--no-save-model", "--seed", "3", "--threads", "1"]
+    flags = [*TINY[name], "--total-timesteps", "512", "--no-save-model", "--seed", "3"]
     if accel:  # ff_ablation has no accelerator
         flags += ["--accel", accel]
     procs = []
