@@ -165,30 +165,40 @@ def _features(agent, obs_raw, state, start):
     return agent.step_lstm(agent.normalize(obs_raw), state, start)[0]
 
 
-def _cell_features(agent, obs_raw, state, start):
-    """Phi_t of step_lstm written out as the LSTM cell's equations on the agent's own nn.LSTM weights, for the
-    inner steps of the iterative attacks: its one-step backward is a few matmuls, several times cheaper than
-    nn.LSTM's. None for an agent without a one-layer nn.LSTM (feed-forward, SB3)."""
+def _cell_features_fn(agent, state, start):
+    """Phi_t of step_lstm as a function of the observation alone, written out as the LSTM cell's equations on the
+    agent's own nn.LSTM weights, for the inner steps of the gradient attacks: the state's part of the gates
+    (W_hh h + b_hh, the largest matmul) is the same for every iterate and computed once, and the one-step backward
+    is a few matmuls, several times cheaper than nn.LSTM's. None for an agent without a one-layer nn.LSTM
+    (feed-forward, SB3)."""
     lstm = getattr(agent, "lstm", None)
     if not isinstance(lstm, torch.nn.LSTM) or lstm.num_layers != 1 or lstm.proj_size or lstm.bidirectional or \
             not lstm.bias or lstm.batch_first:
         return None
     keep = (1.0 - start).view(-1, 1)
     h, c = state[0][0] * keep, state[1][0] * keep
-    gates = torch.nn.functional.linear(agent.normalize(obs_raw), lstm.weight_ih_l0, lstm.bias_ih_l0) + \
-        torch.nn.functional.linear(h, lstm.weight_hh_l0, lstm.bias_hh_l0)
-    i, f, g, o = gates.chunk(4, dim=1)  # PyTorch's gate order
-    return torch.sigmoid(o) * torch.tanh(torch.sigmoid(f) * c + torch.sigmoid(i) * torch.tanh(g))
+    with torch.no_grad():
+        from_state = torch.nn.functional.linear(h, lstm.weight_hh_l0, lstm.bias_hh_l0)
+
+    def features_of(obs_raw):
+        gates = torch.nn.functional.linear(agent.normalize(obs_raw), lstm.weight_ih_l0, lstm.bias_ih_l0) + from_state
+        i, f, g, o = gates.chunk(4, dim=1)  # PyTorch's gate order
+        return torch.sigmoid(o) * torch.tanh(torch.sigmoid(f) * c + torch.sigmoid(i) * torch.tanh(g))
+
+    return features_of
 
 
 def _inner_step_features(agent, obs_raw, state, start, clean_features):
-    """The features function of an iterative attack: the cell equations where they give what the agent's own
-    step_lstm gives on this very step (checked on the clean observation, so an edited Agent is never attacked
-    through equations it no longer has), else step_lstm itself."""
-    cell = _cell_features(agent, obs_raw, state, start)
-    if cell is not None and cell.shape == clean_features.shape and torch.allclose(cell, clean_features, atol=1e-5):
-        return _cell_features
-    return _features
+    """The features function (of the observation) of a gradient attack: the cell equations where they give what the
+    agent's own step_lstm gives on this very step (checked on the clean observation, so an edited Agent is never
+    attacked through equations it no longer has), else step_lstm itself."""
+    cell = _cell_features_fn(agent, state, start)
+    if cell is not None:
+        with torch.no_grad():
+            features = cell(obs_raw)
+        if features.shape == clean_features.shape and torch.allclose(features, clean_features, atol=1e-5):
+            return cell
+    return lambda x: _features(agent, x, state, start)
 
 
 def _grad(objective, obs):
@@ -227,7 +237,7 @@ def iterative_attack(kind, agent, obs_raw, state, start, radius, attacked, gener
         has_prev = torch.ones(obs_raw.shape[0]) if has_prev is None else has_prev
 
     def objective(x):  # (B,): what the attack raises; and, for the detector-aware ones, whether x goes unflagged
-        features = features_of(agent, x, state, start)
+        features = features_of(x)
         if mad:
             gain = torch.distributions.kl_divergence(clean_dist, agent.action_dist(features)).sum(-1)
         else:
@@ -295,7 +305,7 @@ def attack_observation(kind, agent, obs_raw, state, start, radius, attacked=None
             features_of = _inner_step_features(agent, obs_raw, state, start, _features(agent, obs_raw, state, start))
         with torch.enable_grad():
             x = obs_raw.clone().requires_grad_(True)
-            delta = radius * _grad(-agent.get_value(features_of(agent, x, state, start)), x).sign()
+            delta = radius * _grad(-agent.get_value(features_of(x)), x).sign()
     elif kind in ITERATIVE:
         delta = iterative_attack(kind, agent, obs_raw, state, start, radius, attacked, generators, steps, step_scale,
                                  restarts, prev_features, has_prev, threshold, kappa)

@@ -251,16 +251,19 @@ def test_the_iterative_attacks_inner_steps_are_the_agents_own_lstm_step(module):
     start = torch.tensor([0.0, 1.0] * (B // 2))
     with torch.no_grad():
         own = eval_py._features(agent, obs, state, start)
-    torch.testing.assert_close(eval_py._cell_features(agent, obs, state, start), own, rtol=0, atol=1e-6)
-    assert eval_py._inner_step_features(agent, obs, state, start, own) is eval_py._cell_features
+    cell = eval_py._cell_features_fn(agent, state, start)
+    with torch.no_grad():
+        torch.testing.assert_close(cell(obs), own, rtol=0, atol=1e-6)
+        torch.testing.assert_close(eval_py._inner_step_features(agent, obs, state, start, own)(obs), cell(obs),
+                                   rtol=0, atol=0)  # the cell, not the agent's step
     radius = torch.full((OBS_DIM,), EPS)
     for kind in ("fgsm", "pgd", "mad"):
         cell = attack_observation(kind, agent, obs, state, start, radius, generators=lane_generators())
-        eval_py._cell_features, keep = (lambda *a: None), eval_py._cell_features  # force nn.LSTM's step
+        eval_py._cell_features_fn, keep = (lambda *a: None), eval_py._cell_features_fn  # force nn.LSTM's step
         try:
             plain = attack_observation(kind, agent, obs, state, start, radius, generators=lane_generators())
         finally:
-            eval_py._cell_features = keep
+            eval_py._cell_features_fn = keep
         torch.testing.assert_close(cell, plain, rtol=0, atol=1e-5)
 
 
@@ -273,9 +276,12 @@ def test_an_agent_whose_step_is_not_its_lstm_cell_is_attacked_through_its_own_st
     agent.step_lstm = lambda obs_norm, lstm_state, episode_start: own(2 * obs_norm, lstm_state, episode_start)
     with torch.no_grad():
         edited = eval_py._features(agent, obs, state, start)
-    assert eval_py._inner_step_features(agent, obs, state, start, edited) is eval_py._features
+    with torch.no_grad():
+        torch.testing.assert_close(eval_py._inner_step_features(agent, obs, state, start, edited)(obs), edited,
+                                   rtol=0, atol=0)  # its own step: the cell would give other features
+        assert not torch.allclose(eval_py._cell_features_fn(agent, state, start)(obs), edited, atol=1e-3)
     ff = ff_ablation.Agent(OBS_DIM, ACT_DIM, hidden=32)
-    assert eval_py._cell_features(ff, obs, ff.zero_state(B), start) is None
+    assert eval_py._cell_features_fn(ff, ff.zero_state(B), start) is None
 
 
 # ---- the CLI on a tiny real checkpoint (in-process; episodes cut short with --max-steps) ----
