@@ -148,14 +148,14 @@ def test_checkpoint_write_is_atomic(tmp_path, monkeypatch):
 
 
 def test_detection_learns_well_above_the_all_clean_baseline(tmp_path):
-    """eps 1.0 is easy to see: within ~60k steps (under a minute here) the rollout's detection accuracy
-    must beat the all-clean baseline 1 - p_attack = 0.7 by a wide margin. Constant learning rate: annealed
-    to 0 over a 30-iteration run, it would freeze the detector before it has learned."""
-    result = run(["--eps", "1.0", "--total-timesteps", "61440", "--no-anneal-lr", "--no-save-model"], tmp_path,
-                 timeout=600)
+    """eps 1.0 is easy to see: within ~40k steps (4 epochs per update, under 20 s here) the rollout's detection
+    accuracy must beat the all-clean baseline 1 - p_attack = 0.7 by a wide margin. Constant learning rate:
+    annealed to 0 over a 20-iteration run, it would freeze the detector before it has learned."""
+    result = run(["--eps", "1.0", "--total-timesteps", "40960", "--update-epochs", "4", "--no-anneal-lr",
+                  "--no-save-model"], tmp_path, timeout=600)
     assert result.returncode == 0, result.stderr
     accuracies = [float(a) for a in re.findall(r"det_acc ([0-9.]+)", result.stdout)]
-    assert len(accuracies) == 30
+    assert len(accuracies) == 20
     assert sum(accuracies[-3:]) / 3 > 0.9, accuracies
 
 
