@@ -1,21 +1,22 @@
 """Evaluate checkpoints clean and under a suite of observation attacks, with full detection metrics.
 
     python eval.py runs/<run>/trident.pt                       # the paper's Table 1 (FGSM, clean), 200 episodes
-    python eval.py a.pt b.pt --attack fgsm pgd mad random gaussian adaptive none --json results/table.json
+    python eval.py a.pt b.pt --attack fgsm pgd critic mad random gaussian adaptive adaptive-mad none --json t.json
     python eval.py a.pt --eps 0.05 0.1 0.15 0.2                # one row per eps: return and detection against eps
     python eval.py a.pt --attack fgsm pgd none --correct project    # act on a repaired observation where flagged
 
 Protocol (paper 5.4, 6.3): deterministic action (the policy mean), LSTM state reset at each episode
 start, eps / p_attack / attack space from the checkpoint's training args unless given. Detection is
 logged, never used to change actions (unless --correct). Episode k is reset with seed --seed + k and draws its
-attack mask and noise from generators seeded with the same number, and the agent steps each episode alone (a batch
-of one: batched matmuls round differently with the batch size), so an episode's numbers depend on
-nothing but its index: not on --num-envs, nor on which episode ends first. The episode set is always
-indices 0..N-1. The detector's threshold: logit 0 (P = 0.5, the paper's) for accuracy, precision, recall;
-`calibrated` is the threshold that flags --calibration-fpr of the steps of clean episodes (with sensor noise
-under --calibration-noise) from a separate seed range (--calibration-seed), deployable because it never sees
-the test episodes; `oracle_*` are TPR at 1%/5% FPR with the threshold picked on the test episodes themselves
-(an upper bound).
+attack mask and noise from generators seeded with the same number. Episodes run side by side in fixed blocks of
+--block-size lanes: episode k is always lane k % block_size of block k // block_size, and the agent steps every
+lane of a block at every step (ended episodes and missing ones are padding), so each matmul has the block's shape
+and a lane's numbers depend on nothing but its episode: not on --workers (processes that take whole blocks, each
+on one thread), nor on which episode ends first. The episode set is always indices 0..N-1. The detector's
+threshold: logit 0 (P = 0.5, the paper's) for accuracy, precision, recall; `calibrated` is the threshold that
+flags --calibration-fpr of the steps of clean episodes (with sensor noise under --calibration-noise) from a
+separate seed range (--calibration-seed), deployable because it never sees the test episodes; `oracle_*` are TPR
+at 1%/5% FPR with the threshold picked on the test episodes themselves (an upper bound).
 
 Each checkpoint is rebuilt by its own script's `load_agent` (dispatch on the recorded algo). The agent
 eval drives must have:
