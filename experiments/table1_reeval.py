@@ -49,9 +49,9 @@ def main():
                 detection = lambda r: r["detection"]["accuracy"] if r["detection"] else None  # noqa: E731
                 models.append({"algo": entry["algo"], "seed": entry["train_seed"], "attack": attack,
                                "old_mean": o["mean"], "old_std": o["std"], "new_mean": n["mean"], "new_std": n["std"],
-                               "difference": n["mean"] - o["mean"], "old_sem": sem,
-                               "inside_old_spread": abs(n["mean"] - o["mean"]) <= o["std"],
-                               "within_two_sem": abs(n["mean"] - o["mean"]) <= 2 * sem,
+                               "difference": n["mean"] - o["mean"], "old_sem": float(sem),
+                               "inside_old_spread": bool(abs(n["mean"] - o["mean"]) <= o["std"]),
+                               "within_two_sem": bool(abs(n["mean"] - o["mean"]) <= 2 * sem),
                                "old_detection": detection(o), "new_detection": detection(n),
                                "eval_py": version, "block_size": n.get("block_size")})
                 arms.setdefault((entry["algo"], attack), []).append(models[-1])
@@ -61,7 +61,7 @@ def main():
         summary.append({"algo": algo, "attack": attack, "seeds": [r["seed"] for r in rows],
                         "old_mean": float(np.mean(old_means)), "old_std": float(np.std(old_means, ddof=1)),
                         "new_mean": float(np.mean(new_means)), "new_std": float(np.std(new_means, ddof=1)),
-                        "inside_old_runs": min(old_means) <= np.mean(new_means) <= max(old_means)})
+                        "inside_old_runs": bool(min(old_means) <= np.mean(new_means) <= max(old_means))})
     lines = ["| model | attack | old mean ± std | new mean ± std | new − old | inside old spread | within 2 SE |"
              " old / new detection |", "| --- | --- | --- | --- | --- | --- | --- | --- |"]
     pct = lambda x: "-" if x is None else f"{100 * x:.2f}%"  # noqa: E731
