@@ -6,6 +6,7 @@ import torch
 
 ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 sys.path.insert(0, ROOT)
+torch.set_num_threads(1)  # the suite runs on two pytest-xdist workers, one per core
 
 
 @pytest.fixture(autouse=True)
