@@ -70,8 +70,8 @@ def main():
                      f"{r['new_mean']:.1f} ± {r['new_std']:.1f} | {r['difference']:+.1f} | "
                      f"{'yes' if r['inside_old_spread'] else 'no'} | {'yes' if r['within_two_sem'] else 'no'} | "
                      f"{pct(r['old_detection'])} / {pct(r['new_detection'])} |")
-    lines += ["", "| arm | attack | seeds | old mean ± std over runs | new mean ± std over runs | new inside the old runs |",
-              "| --- | --- | --- | --- | --- | --- |"]
+    lines += ["", "| arm | attack | seeds | old mean ± std over runs | new mean ± std over runs "
+              "| new inside the old runs |", "| --- | --- | --- | --- | --- | --- |"]
     for s in summary:
         lines.append(f"| {s['algo']} | {s['attack']} | {', '.join(map(str, s['seeds']))} | {s['old_mean']:.1f} ± "
                      f"{s['old_std']:.1f} | {s['new_mean']:.1f} ± {s['new_std']:.1f} | "

@@ -74,13 +74,15 @@ def parse_and_check(module, argv, capsys, monkeypatch):
 
 
 def run_eval_in_process(argv, capsys):
-    """eval.py's main on argv in this process, one worker, no progress bar: (exit code, stdout, stderr)."""
+    """eval.py's main on argv in this process, no progress bar, one worker unless argv says: (exit code, stdout,
+    stderr)."""
     import tyro
 
     import eval as eval_py
 
+    workers = [] if "--workers" in argv else ["--workers", "1"]
     try:
-        eval_py.main(tyro.cli(eval_py.Args, args=[*argv, "--no-progress", "--workers", "1"]))
+        eval_py.main(tyro.cli(eval_py.Args, args=[*argv, "--no-progress", *workers]))
         code = 0
     except SystemExit as e:
         code = e.code

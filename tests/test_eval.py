@@ -6,14 +6,14 @@ import sys
 import numpy as np
 import pytest
 import torch
-import tyro
 
-from conftest import script
+from conftest import run_eval_in_process, script
 import eval as eval_py
 from eval import attack_observation, attack_scale, detection_metrics, run_episodes
 from trident_ppo_lstm import Agent, fgsm_attack
 
 OBS_DIM, ACT_DIM, B, EPS = 17, 6, 8, 0.15
+run_eval = run_eval_in_process  # eval.py's main in this process: (exit code, stdout, stderr)
 
 
 # ---- metrics against hand-computed cases ----
@@ -285,17 +285,6 @@ def test_an_agent_whose_step_is_not_its_lstm_cell_is_attacked_through_its_own_st
 
 
 # ---- the CLI on a tiny real checkpoint (in-process; episodes cut short with --max-steps) ----
-
-def run_eval(argv, capsys):
-    """eval.py's main on argv, in this process: (exit code, stdout, stderr)."""
-    try:
-        eval_py.main(tyro.cli(eval_py.Args, args=[*argv, "--no-progress"]))
-        code = 0
-    except SystemExit as e:
-        code = e.code
-    out, err = capsys.readouterr()
-    return code, out, err
-
 
 @pytest.fixture
 def tiny_checkpoint(tiny_checkpoints):

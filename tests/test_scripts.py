@@ -8,25 +8,11 @@ import sys
 
 import pytest
 import torch
-import tyro
-
-import eval as eval_py
-from conftest import parse_and_check, script
+from conftest import TINY_FLAGS, parse_and_check, run_eval_in_process, script
 
 TRIDENT_FAMILY = ["trident_ppo_lstm", "nodetect_ablation", "ff_ablation"]
 SCRIPTS = TRIDENT_FAMILY + ["trident_mixture", "sb3_baseline"]
 OBS_DIM, ACT_DIM, NUM_ENVS, EPS = 17, 6, 8, 0.15
-TINY = {
-    "trident_ppo_lstm": ["--num-envs", "2", "--num-steps", "64", "--seq-len", "16", "--num-minibatches", "2",
-                         "--update-epochs", "1", "--total-timesteps", "512"],
-    "nodetect_ablation": ["--num-envs", "2", "--num-steps", "64", "--seq-len", "16", "--num-minibatches", "2",
-                          "--update-epochs", "1", "--total-timesteps", "512"],
-    "ff_ablation": ["--num-envs", "2", "--num-steps", "64", "--num-minibatches", "2", "--update-epochs", "1",
-                    "--total-timesteps", "512"],
-    "trident_mixture": ["--num-envs", "2", "--num-steps", "64", "--seq-len", "16", "--num-minibatches", "2",
-                        "--update-epochs", "1", "--total-timesteps", "512"],
-    "sb3_baseline": ["--total-timesteps", "1024", "--no-progress"],
-}
 
 
 def agent_of(name):
@@ -65,16 +51,6 @@ def test_gae_is_the_main_scripts(name):
         assert torch.equal(a, b)
 
 
-def evaluate_in_process(argv, capsys):
-    try:
-        eval_py.main(tyro.cli(eval_py.Args, args=[*argv, "--no-progress", "--workers", "1"]))
-        code = 0
-    except SystemExit as e:
-        code = e.code
-    out, err = capsys.readouterr()
-    return code, err
-
-
 @pytest.mark.parametrize("name", SCRIPTS)
 def test_a_tiny_run_writes_a_checkpoint_that_eval_evaluates(name, tiny_runs, tmp_path, capsys):
     checkpoint, stderr, run_dir = tiny_runs[name]
@@ -91,8 +67,8 @@ def test_a_tiny_run_writes_a_checkpoint_that_eval_evaluates(name, tiny_runs, tmp
     else:
         assert not accel_lines
     out = tmp_path / "eval.json"
-    code, err = evaluate_in_process([checkpoint, "--episodes", "1", "--max-steps", "50", "--attack", "fgsm", "none",
-                                     "--calibration-episodes", "1", "--json", str(out)], capsys)
+    code, _, err = run_eval_in_process([checkpoint, "--episodes", "1", "--max-steps", "50", "--attack", "fgsm", "none",
+                                        "--calibration-episodes", "1", "--json", str(out)], capsys)
     assert code == 0, err
     (entry,) = json.loads(out.read_text())["checkpoints"]
     assert entry["algo"] == name and [r["lengths"] for r in entry["results"]] == [[50], [50]]
@@ -170,14 +146,14 @@ def test_eps_out_of_range_is_refused_on_the_command_line(name, tmp_path):
 def test_a_terminating_mujoco_task_trains_and_evaluates_episodes_that_end_early(env_id, tmp_path, capsys):
     """Hopper, Walker2d and Ant end an episode when the body falls: the rollout then starts the next episode with
     no bootstrap (test_gae.py), and eval.py scores each episode to its own end."""
-    result = subprocess.run([sys.executable, script("trident_ppo_lstm.py"), *TINY["trident_ppo_lstm"], "--env-id",
+    result = subprocess.run([sys.executable, script("trident_ppo_lstm.py"), *TINY_FLAGS["trident_ppo_lstm"], "--env-id",
                              env_id, "--threads", "1"], cwd=tmp_path, capture_output=True, text=True, timeout=600)
     assert result.returncode == 0, result.stderr
     (checkpoint,) = glob.glob(str(tmp_path / "runs" / "*" / "trident.pt"))
     out = tmp_path / "eval.json"
     max_steps = 1000 if env_id != "Ant-v5" else 100  # an untrained Ant rarely falls: cut it short
-    code, err = evaluate_in_process([checkpoint, "--episodes", "4", "--attack", "none", "--calibration-episodes", "1",
-                                     "--max-steps", str(max_steps), "--json", str(out)], capsys)
+    code, _, err = run_eval_in_process([checkpoint, "--episodes", "4", "--attack", "none", "--calibration-episodes",
+                                        "1", "--max-steps", str(max_steps), "--json", str(out)], capsys)
     assert code == 0, err
     (row,) = json.loads(out.read_text())["checkpoints"][0]["results"]
     assert row["episodes"] == 4 and all(1 <= n <= max_steps for n in row["lengths"])
