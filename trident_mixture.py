@@ -120,8 +120,8 @@ class Args:
     # the mixture (each piece off: the paper's algorithm)
     attacks: Tuple[Literal["fgsm", "pgd", "random", "mad", "adaptive"], ...] = ("fgsm", "pgd", "random", "mad")
     """each attacked step draws one of these, uniformly (the paper: fgsm only; adaptive: pgd that keeps the
-    detector's logit under 0). pgd here is k steps of eps/k from a random start, last iterate: weaker than eval.py's
-    pgd (best iterate, 2.5 eps/k steps), which is its critic attack's kin (docs/detector.md)"""
+    detector's logit under 0). pgd and mad take k steps of eps/k from a uniform start in the ball and keep the last
+    iterate (eval.py's up to commit 004144c), weaker than eval.py's pgd now (docs/detector.md)"""
     eps_range: Optional[Tuple[float, float]] = (0.1, 0.2)
     """each attacked step draws its eps uniformly from [low, high] (paper 8.2); none: always --eps"""
     attack_steps: int = 10
