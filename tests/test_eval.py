@@ -366,6 +366,19 @@ def test_bad_eval_flags_are_refused_in_one_line(tiny_checkpoint, capsys, flags, 
     assert "Traceback" not in stderr and len(stderr.strip().splitlines()) == 1
 
 
+@pytest.mark.parametrize("argv, message", [
+    (["--num-envs", "4"], "--num-envs is gone: episodes run in blocks of --block-size lanes"),
+    (["--threads=2"], "--threads is gone"),
+    (["--workers", "abc"], "Error parsing --workers"),
+    (["--no-such-flag"], "Unrecognized options: --no-such-flag"),
+])
+def test_a_flag_eval_does_not_take_gets_one_line_on_the_command_line(argv, message, tmp_path):
+    result = subprocess.run([sys.executable, script("eval.py"), "x.pt", *argv], cwd=tmp_path, capture_output=True,
+                            text=True, timeout=120)
+    assert result.returncode == 2 and message in result.stderr, result.stderr
+    assert len(result.stderr.strip().splitlines()) == 1 and "Traceback" not in result.stderr
+
+
 def per_episode(report):
     return [(r["attack"], r["returns"], r["lengths"], r["detection"] and (r["detection"]["tp"], r["detection"]["fp"]))
             for r in report["checkpoints"][0]["results"]]
@@ -397,6 +410,13 @@ def test_the_episode_set_is_the_first_indices_whatever_ends_first():
     for k in (1, 4):
         (alone,) = run_episodes(agent, setting, 6, block_size=4, indices=[k], progress=False)
         assert alone["ret"] == together[k]["ret"] and alone["logits"] == together[k]["logits"]
+    pool = eval_py.make_pool(2)
+    try:  # two worker processes, blocks finishing in any order
+        pooled = run_episodes(agent, setting, 6, block_size=4, progress=False, pool=pool)
+    finally:
+        pool.terminate()
+    assert [(r["ret"], r["length"], r["logits"]) for r in pooled] == [(r["ret"], r["length"], r["logits"])
+                                                                      for r in together]
 
 
 def test_record_keeps_each_steps_true_observation_and_changes_nothing_else():
