@@ -43,8 +43,13 @@ class Args:
     """torch intra-op threads (2 suits this project's 2-core machine; see README)"""
     accel: Literal["auto", "off"] = "auto"
     """auto: use accel/ (C rollout step, fused unroll) where it matches this script on this agent; off: never"""
-    track: bool = True
-    """write tensorboard events under runs/<run_name>"""
+    track: bool = False
+    """if toggled, track the run with Weights & Biases, as CleanRL's --track does (tensorboard events are always
+    written under runs/<run_name>; WANDB_MODE=offline needs no server)"""
+    wandb_project_name: str = "trident"
+    """the W&B project of --track"""
+    wandb_entity: Optional[str] = None
+    """the W&B entity (team) of --track"""
     save_model: bool = True
     """write the checkpoint runs/<run_name>/trident.pt"""
     checkpoint_every: int = 10
@@ -430,17 +435,19 @@ if __name__ == "__main__":
     args.num_iterations = args.total_timesteps // args.batch_size
     run_name = f"{args.env_id}__{args.exp_name}__{args.seed}__{int(time.time())}"
     run_dir = os.path.dirname(os.path.abspath(args.resume)) if resumed else os.path.join("runs", run_name)
-    if args.track or args.save_model:
-        os.makedirs(run_dir, exist_ok=True)
+    os.makedirs(run_dir, exist_ok=True)
     checkpoint_path = args.resume if resumed else os.path.join(run_dir, "trident.pt")
-    writer = None
-    if args.track:
-        from torch.utils.tensorboard import SummaryWriter
+    if args.track:  # W&B mirrors the tensorboard events below (sync_tensorboard), as in CleanRL
+        import wandb
 
-        purge_step = resumed["global_step"] + 1 if resumed else None  # drop the events logged after the checkpoint
-        writer = SummaryWriter(run_dir, purge_step=purge_step)
-        table = "\n".join(f"|{key}|{value}|" for key, value in vars(args).items())
-        writer.add_text("hyperparameters", f"|param|value|\n|-|-|\n{table}")
+        wandb.init(project=args.wandb_project_name, entity=args.wandb_entity, sync_tensorboard=True,
+                   config=vars(args), name=os.path.basename(run_dir), dir=run_dir, save_code=True)
+    from torch.utils.tensorboard import SummaryWriter
+
+    purge_step = resumed["global_step"] + 1 if resumed else None  # drop the events logged after the checkpoint
+    writer = SummaryWriter(run_dir, purge_step=purge_step)
+    table = "\n".join(f"|{key}|{value}|" for key, value in vars(args).items())
+    writer.add_text("hyperparameters", f"|param|value|\n|-|-|\n{table}")
 
     # TRY NOT TO MODIFY: seeding
     random.seed(args.seed)
@@ -534,9 +541,8 @@ if __name__ == "__main__":
                 finished = infos["_episode"]
                 for r, l in zip(infos["episode"]["r"][finished], infos["episode"]["l"][finished]):
                     episodic_returns.append(float(r))
-                    if writer:
-                        writer.add_scalar("charts/episodic_return", r, global_step)
-                        writer.add_scalar("charts/episodic_length", l, global_step)
+                    writer.add_scalar("charts/episodic_return", r, global_step)
+                    writer.add_scalar("charts/episodic_length", l, global_step)
         rollout_seconds += time.time() - iteration_start
 
         with torch.no_grad():
@@ -620,17 +626,16 @@ if __name__ == "__main__":
         recent_return = np.mean(episodic_returns[-10:]) if episodic_returns else float("nan")
 
         # TRY NOT TO MODIFY: record rewards for plotting purposes
-        if writer:
-            writer.add_scalar("charts/learning_rate", optimizer.param_groups[0]["lr"], global_step)
-            writer.add_scalar("losses/value_loss", v_loss.item(), global_step)
-            writer.add_scalar("losses/policy_loss", pg_loss.item(), global_step)
-            writer.add_scalar("losses/entropy", entropy_loss.item(), global_step)
-            writer.add_scalar("losses/old_approx_kl", old_approx_kl.item(), global_step)
-            writer.add_scalar("losses/approx_kl", approx_kl.item(), global_step)
-            writer.add_scalar("losses/first_minibatch_ratio_error", first_ratio_error, global_step)
-            writer.add_scalar("losses/clipfrac", np.mean(clipfracs), global_step)
-            writer.add_scalar("losses/explained_variance", explained_var, global_step)
-            writer.add_scalar("charts/SPS", sps, global_step)
+        writer.add_scalar("charts/learning_rate", optimizer.param_groups[0]["lr"], global_step)
+        writer.add_scalar("losses/value_loss", v_loss.item(), global_step)
+        writer.add_scalar("losses/policy_loss", pg_loss.item(), global_step)
+        writer.add_scalar("losses/entropy", entropy_loss.item(), global_step)
+        writer.add_scalar("losses/old_approx_kl", old_approx_kl.item(), global_step)
+        writer.add_scalar("losses/approx_kl", approx_kl.item(), global_step)
+        writer.add_scalar("losses/first_minibatch_ratio_error", first_ratio_error, global_step)
+        writer.add_scalar("losses/clipfrac", np.mean(clipfracs), global_step)
+        writer.add_scalar("losses/explained_variance", explained_var, global_step)
+        writer.add_scalar("charts/SPS", sps, global_step)
         print(f"iter {iteration}/{args.num_iterations} step {global_step} return {recent_return:.1f} SPS {sps}",
               flush=True)
 
@@ -644,5 +649,6 @@ if __name__ == "__main__":
         print(f"model saved to {checkpoint_path}")
     print(f"seconds: rollout {rollout_seconds:.2f} update {update_seconds:.2f} total {time.time() - start_time:.2f}")
     envs.close()
-    if writer:
-        writer.close()
+    writer.close()
+    if args.track:
+        wandb.finish()

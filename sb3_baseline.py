@@ -44,6 +44,13 @@ class Args:
     """also write the checkpoints every N env steps (0: only at the end)"""
     progress: bool = True
     """show SB3's progress bar"""
+    track: bool = False
+    """if toggled, track the run with Weights & Biases, as CleanRL's --track does (SB3's tensorboard events are
+    always written under runs/<run_name>; WANDB_MODE=offline needs no server)"""
+    wandb_project_name: str = "trident"
+    """the W&B project of --track"""
+    wandb_entity: Optional[str] = None
+    """the W&B entity (team) of --track"""
     resume: Optional[str] = None
     """a sb3_baseline.pt to go on from (its run folder, flags, optimizer, normalizer and random states; the env's
     own state is not saved, so a resumed run starts a new episode); other flags are ignored"""
@@ -228,6 +235,11 @@ if __name__ == "__main__":
         from torch.utils.tensorboard import SummaryWriter
 
         SummaryWriter(run_dir, purge_step=model.num_timesteps + 1).close()  # drop events logged after the checkpoint
+    if args.track:  # W&B mirrors SB3's tensorboard events (sync_tensorboard), as in CleanRL
+        import wandb
+
+        wandb.init(project=args.wandb_project_name, entity=args.wandb_entity, sync_tensorboard=True,
+                   config=vars(args), name=os.path.basename(run_dir), dir=run_dir, save_code=True)
     model.set_logger(configure(run_dir, ["tensorboard"]))  # runs/<run_name>/events.out.tfevents.*
 
     class SaveEvery(BaseCallback):
@@ -251,3 +263,5 @@ if __name__ == "__main__":
     print(f"step {model.num_timesteps} return {recent:.1f} SPS {sps} seconds {seconds:.2f}")
     print(f"model saved to {checkpoint_path}")
     envs.close()
+    if args.track:
+        wandb.finish()
