@@ -21,6 +21,7 @@ import re
 import statistics
 import subprocess
 import sys
+import tempfile
 import time
 
 ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
@@ -77,8 +78,9 @@ def run_trident(steps, threads, reference, flags=(), pieces=None, script=None):
         "--total-timesteps", str(steps), "--threads", str(threads), "--no-track", "--no-save-model"]
     env = {**os.environ, **({"TRIDENT_ACCEL_PIECES": pieces} if pieces is not None else {})}
     script = script or os.path.join(ROOT, "trident_ppo_lstm.py")
-    out = subprocess.run([sys.executable, script, *flags], capture_output=True, text=True, check=True,
-                         cwd=os.path.dirname(script), env=env)
+    with tempfile.TemporaryDirectory() as cwd:  # the run's tensorboard events go there, not into the checkout
+        out = subprocess.run([sys.executable, script, *flags], capture_output=True, text=True, check=True, cwd=cwd,
+                             env=env)
     sps = int(re.findall(r"SPS (\d+)", out.stdout)[-1])
     if "phase seconds:" in out.stdout:  # scripts before the readable rewrite: per-phase timers
         phases = dict((k, float(v)) for k, v in re.findall(r"(\w+) ([0-9.]+)", out.stdout.split("phase seconds:")[-1]))
