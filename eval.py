@@ -100,6 +100,11 @@ class Args:
     """worker processes that take blocks (1: all in this process); each computes on one thread"""
     max_steps: Optional[int] = None
     """cut every episode at this many steps (default: the env's own limit; for quick checks)"""
+    video: Optional[str] = None
+    """render --video-episodes under the first --attack (and the first eps) into this file (.mp4 or .gif), each frame
+    marked with whether the step was attacked and the detector's logit and flag (MUJOCO_GL=egl when headless)"""
+    video_episodes: List[int] = field(default_factory=lambda: [0])
+    """episode indices --video renders (the same episodes, and so the same numbers, as the evaluation's)"""
     json: Optional[str] = None
     """write every number, per-episode returns included, to this file"""
     progress: bool = True
@@ -146,7 +151,7 @@ def load(path):
     try:
         env = gym.make(checkpoint["env_id"])
     except Exception as e:
-        fail(f"{path}: env {checkpoint['env_id']!r} cannot be made ({type(e).__name__})")
+        fail(f"{path}: env {checkpoint['env_id']!r} cannot be made ({type(e).__name__}: {first_line(e)})")
     obs_shape, act_shape = env.observation_space.shape, getattr(env.action_space, "shape", None)
     env.close()
     if obs_shape != (agent.obs_dim,):
@@ -412,6 +417,7 @@ class Setting:
     repair_radius: Optional[torch.Tensor] = None
     record: bool = False
     max_steps: Optional[int] = None
+    frames: bool = False  # render every step (rgb, VIDEO_SIZE) with what the detector said, for --video
 
 
 def run_block(agent, setting, block, block_size, indices):
@@ -426,6 +432,8 @@ def run_block(agent, setting, block, block_size, indices):
     episodes = [block * block_size + lane for lane in range(block_size)]
     live = [k in indices for k in episodes]
     make = dict(max_episode_steps=s.max_steps) if s.max_steps else {}
+    if s.frames:
+        make.update(render_mode="rgb_array", width=VIDEO_SIZE[0], height=VIDEO_SIZE[1])
     envs = [gym.make(s.env_id, **make) if alive else None for alive in live]
     env = next(e for e in envs if e is not None)
     low, high = env.action_space.low, env.action_space.high
@@ -440,7 +448,7 @@ def run_block(agent, setting, block, block_size, indices):
     prev, has_prev = None, torch.zeros(block_size)
     p = 1.0 if s.kind == "gaussian" else s.p_attack  # sensor noise is always there, and it is not an attack
     has_detector = hasattr(agent, "detect")
-    records = {k: dict(ret=0.0, length=0, labels=[], logits=[], starts=[], observations=[], corrected=0)
+    records = {k: dict(ret=0.0, length=0, labels=[], logits=[], starts=[], observations=[], corrected=0, frames=[])
                for k, alive in zip(episodes, live) if alive}
     with torch.no_grad():
         while any(running):
@@ -469,6 +477,10 @@ def run_block(agent, setting, block, block_size, indices):
                     r["corrected"] += int(s.correct != "none" and flags[lane])
                 if s.record:
                     r["observations"].append(obs[lane].numpy().copy())
+                if s.frames:  # the scene the agent is about to act in, and what the detector made of its input
+                    flagged = bool(has_detector and has_prev[lane] and logits[lane] > s.threshold)
+                    r["frames"].append((envs[lane].render(), bool(attacked[lane]) and s.kind != "gaussian",
+                                        logits[lane] if has_detector and has_prev[lane] else None, flagged))
                 next_obs, reward, terminated, truncated, _ = envs[lane].step(np.clip(actions[lane], low, high))
                 obs[lane] = torch.as_tensor(next_obs, dtype=torch.float32)
                 r["ret"], r["length"] = r["ret"] + float(reward), r["length"] + 1
@@ -477,6 +489,62 @@ def run_block(agent, setting, block, block_size, indices):
                     envs[lane].close()
             prev, start, has_prev = features, torch.zeros(block_size), torch.ones(block_size)
     return records
+
+
+VIDEO_SIZE = (480, 320)
+
+
+def overlay(frame, attacked, logit, flagged, threshold, step):
+    """One video frame: the render with a bar across the top naming the step, whether the observation was
+    attacked, and the detector's logit and verdict at its threshold (red border while it flags the step)."""
+    from PIL import Image, ImageDraw
+
+    image = Image.fromarray(frame)
+    draw = ImageDraw.Draw(image)
+    width, height = image.size
+    draw.rectangle([0, 0, width, 22], fill=(0, 0, 0))
+    said = "no previous step" if logit is None else f"logit {logit:+.2f} vs {threshold:+.2f}"
+    draw.text((6, 5), f"t {step:4d}  {'ATTACKED' if attacked else 'clean   '}  {said}", fill=(255, 255, 255))
+    verdict = "FLAGGED" if flagged else "quiet"
+    draw.text((width - 60, 5), verdict, fill=(255, 60, 60) if flagged else (120, 220, 120))
+    if attacked:  # an orange square: the agent saw a perturbed observation at this step
+        draw.rectangle([width - 84, 6, width - 72, 16], fill=(255, 160, 0))
+    if flagged:
+        draw.rectangle([0, 0, width - 1, height - 1], outline=(255, 40, 40), width=4)
+    return np.asarray(image)
+
+
+def write_video(path, runs, threshold, fps=30):
+    """The rendered episodes one after another into path (.gif, or any format imageio's ffmpeg writes: .mp4)."""
+    import imageio.v2 as imageio
+
+    frames = [overlay(frame, attacked, logit, flagged, threshold, t) for run in runs
+              for t, (frame, attacked, logit, flagged) in enumerate(run["frames"])]
+    os.makedirs(os.path.dirname(os.path.abspath(path)) or ".", exist_ok=True)
+    if path.endswith(".gif"):
+        imageio.mimsave(path, frames, duration=1000 / fps, loop=0)
+    else:
+        imageio.mimsave(path, frames, fps=fps)
+    return len(frames)
+
+
+def check_rendering(env_id):
+    """One line naming MUJOCO_GL=egl, not a traceback, where the env cannot render here."""
+    import gymnasium as gym
+
+    import warnings
+
+    try:
+        with warnings.catch_warnings():  # GLFW's warning would make the one line two
+            warnings.simplefilter("ignore")
+            env = gym.make(env_id, render_mode="rgb_array", width=VIDEO_SIZE[0], height=VIDEO_SIZE[1])
+            env.reset(seed=0)
+            env.render()
+            env.close()
+    except Exception as e:
+        print(f"eval.py: error: --video: {env_id} cannot render here ({type(e).__name__}: {first_line(e)}); for "
+              "headless rendering set MUJOCO_GL=egl", file=sys.stderr, flush=True)
+        os._exit(2)  # not sys.exit: the half-made GL context's finalizers would print tracebacks on the way out
 
 
 def _worker_init():
@@ -644,14 +712,23 @@ def check(args):
         fail(f"--step-scale must be a finite number > 0, got {args.step_scale}")
     if not (math.isfinite(args.kappa) and args.kappa >= 0) or not 0 < args.calibration_fpr < 1:
         fail("--kappa must be a finite number >= 0 and --calibration-fpr in (0, 1)")
+    if args.video is not None and (not args.video_episodes or min(args.video_episodes) < 0):
+        fail("--video-episodes must be episode indices >= 0")
     if args.calibration_noise and (args.eps is not None and len(args.eps) != 1 or args.calibration_episodes == 0):
         fail("--calibration-noise calibrates on one noise level: give one --eps and --calibration-episodes >= 1")
 
 
 def main(args):
     check(args)
+    if args.video and "MUJOCO_GL" not in os.environ and not os.environ.get("DISPLAY"):
+        os.environ["MUJOCO_GL"] = "egl"  # headless: MuJoCo reads it when it is first imported, in load() below
+    if args.video and os.environ.get("MUJOCO_GL") not in (None, "egl", "glfw", "osmesa"):
+        fail(f"--video: MUJOCO_GL={os.environ['MUJOCO_GL']} is not a MuJoCo backend; for headless rendering set "
+             "MUJOCO_GL=egl")
     torch.distributions.Distribution.set_default_validate_args(False)
     loaded = [(path, *load(path)) for path in args.checkpoints]  # every file checked before any episode runs
+    if args.video:
+        check_rendering(loaded[0][2]["env_id"])
     for path, agent, _ in loaded:
         if args.correct != "none" and not (hasattr(agent, "detect") and hasattr(agent, "predictor")):
             fail(f"--correct {args.correct}: {path} has no detector that predicts the observation to repair with")
@@ -664,6 +741,8 @@ def main(args):
     finally:
         if pool is not None:
             pool.terminate()
+    if args.video:
+        render_video(args, *loaded[0], report["checkpoints"][0]["calibrated_threshold"])
     print_tables(report)
     if args.json:
         os.makedirs(os.path.dirname(os.path.abspath(args.json)), exist_ok=True)
@@ -673,6 +752,25 @@ def main(args):
         os.replace(tmp, args.json)
         print(f"\nwrote {args.json}")
     return report
+
+
+def render_video(args, path, agent, checkpoint, calibrated_threshold):
+    """--video: the chosen episodes of the first checkpoint under the first attack and eps, as evaluated."""
+    train = checkpoint["args"]
+    kind, eps = args.attack[0], (args.eps or [train.get("eps", 0.15)])[0]
+    space = args.attack_space or train.get("attack_space", "raw")
+    radius, noise = attack_scale(agent, eps, args.noise_std if args.noise_std is not None else eps / 2, space)
+    repair_eps = args.repair_eps if args.repair_eps is not None else train.get("eps", 0.15)
+    threshold = 0.0 if calibrated_threshold is None else calibrated_threshold
+    setting = Setting(checkpoint["env_id"], kind, args.seed, radius,
+                      args.p_attack if args.p_attack is not None else train.get("p_attack", 0.3), args.attack_steps,
+                      args.step_scale, args.restarts, noise, threshold, args.kappa, args.correct,
+                      attack_scale(agent, repair_eps, None, train.get("attack_space", "raw"))[0],
+                      max_steps=args.max_steps, frames=True)
+    runs = run_episodes(agent, setting, max(args.video_episodes) + 1, args.block_size, indices=args.video_episodes,
+                        progress=False)
+    count = write_video(args.video, runs, threshold)
+    print(f"{path}: wrote {args.video} ({count} frames: episodes {args.video_episodes}, {kind} eps {eps:g})")
 
 
 def evaluate_checkpoint(args, path, agent, checkpoint, noise_std_at, pool):
