@@ -105,6 +105,8 @@ class Args:
     marked with whether the step was attacked and the detector's logit and flag (MUJOCO_GL=egl when headless)"""
     video_episodes: List[int] = field(default_factory=lambda: [0])
     """episode indices --video renders (the same episodes, and so the same numbers, as the evaluation's)"""
+    video_stride: int = 1
+    """--video keeps every N-th step (a smaller file)"""
     json: Optional[str] = None
     """write every number, per-episode returns included, to this file"""
     progress: bool = True
@@ -433,7 +435,7 @@ def run_block(agent, setting, block, block_size, indices):
     live = [k in indices for k in episodes]
     make = dict(max_episode_steps=s.max_steps) if s.max_steps else {}
     if s.frames:
-        make.update(render_mode="rgb_array", width=VIDEO_SIZE[0], height=VIDEO_SIZE[1])
+        make.update(render_mode="rgb_array", width=VIDEO_SIZE[0], height=VIDEO_SIZE[1], camera_name=VIDEO_CAMERA)
     envs = [gym.make(s.env_id, **make) if alive else None for alive in live]
     env = next(e for e in envs if e is not None)
     low, high = env.action_space.low, env.action_space.high
@@ -492,6 +494,7 @@ def run_block(agent, setting, block, block_size, indices):
 
 
 VIDEO_SIZE = (480, 320)
+VIDEO_CAMERA = "track"  # the MuJoCo locomotion models' camera that follows the body
 
 
 def overlay(frame, attacked, logit, flagged, threshold, step):
@@ -514,12 +517,14 @@ def overlay(frame, attacked, logit, flagged, threshold, step):
     return np.asarray(image)
 
 
-def write_video(path, runs, threshold, fps=30):
-    """The rendered episodes one after another into path (.gif, or any format imageio's ffmpeg writes: .mp4)."""
+def write_video(path, runs, threshold, stride=1, fps=20):
+    """The rendered episodes one after another into path (.gif, or any format imageio's ffmpeg writes: .mp4), every
+    stride-th step, played at fps / stride (fps: the env's steps per second, HalfCheetah's 20)."""
     import imageio.v2 as imageio
 
     frames = [overlay(frame, attacked, logit, flagged, threshold, t) for run in runs
-              for t, (frame, attacked, logit, flagged) in enumerate(run["frames"])]
+              for t, (frame, attacked, logit, flagged) in enumerate(run["frames"]) if t % stride == 0]
+    fps = fps / stride
     os.makedirs(os.path.dirname(os.path.abspath(path)) or ".", exist_ok=True)
     if path.endswith(".gif"):
         imageio.mimsave(path, frames, duration=1000 / fps, loop=0)
@@ -537,7 +542,8 @@ def check_rendering(env_id):
     try:
         with warnings.catch_warnings():  # GLFW's warning would make the one line two
             warnings.simplefilter("ignore")
-            env = gym.make(env_id, render_mode="rgb_array", width=VIDEO_SIZE[0], height=VIDEO_SIZE[1])
+            env = gym.make(env_id, render_mode="rgb_array", width=VIDEO_SIZE[0], height=VIDEO_SIZE[1],
+                           camera_name=VIDEO_CAMERA)
             env.reset(seed=0)
             env.render()
             env.close()
@@ -694,7 +700,7 @@ def check(args):
     """Bad flags: one line and exit 2, before any checkpoint is read."""
     if not args.checkpoints:
         fail("give at least one checkpoint file")
-    for name in ("episodes", "attack_steps", "restarts", "block_size", "workers"):
+    for name in ("episodes", "attack_steps", "restarts", "block_size", "workers", "video_stride"):
         if getattr(args, name) < 1:
             fail(f"--{name.replace('_', '-')} must be >= 1, got {getattr(args, name)}")
     if args.calibration_episodes < 0 or (args.max_steps is not None and args.max_steps < 1):
@@ -769,7 +775,10 @@ def render_video(args, path, agent, checkpoint, calibrated_threshold):
                       max_steps=args.max_steps, frames=True)
     runs = run_episodes(agent, setting, max(args.video_episodes) + 1, args.block_size, indices=args.video_episodes,
                         progress=False)
-    count = write_video(args.video, runs, threshold)
+    import gymnasium as gym
+
+    fps = gym.make(checkpoint["env_id"]).metadata.get("render_fps", 30)  # real time
+    count = write_video(args.video, runs, threshold, args.video_stride, fps)
     print(f"{path}: wrote {args.video} ({count} frames: episodes {args.video_episodes}, {kind} eps {eps:g})")
 
 

@@ -360,6 +360,8 @@ def test_calibration_noise_sets_the_threshold_on_noisy_clean_steps(tiny_checkpoi
     (["--step-scale", "nan"], "--step-scale must be a finite number > 0"),
     (["--repair-eps", "-1"], "--repair-eps must be a finite number >= 0"),
     (["--max-steps", "0"], "--max-steps >= 1"),
+    (["--video-stride", "0"], "--video-stride must be >= 1, got 0"),
+    (["--video", "v.mp4", "--video-episodes", "-1"], "--video-episodes must be episode indices >= 0"),
 ])
 def test_bad_eval_flags_are_refused_in_one_line(tiny_checkpoint, capsys, flags, message):
     code, _, stderr = run_eval([tiny_checkpoint, *flags], capsys)
