@@ -44,6 +44,8 @@ class Args:
     """also write the checkpoints every N env steps (0: only at the end)"""
     progress: bool = True
     """show SB3's progress bar"""
+    capture_video: bool = False
+    """whether to capture videos of the agent's performances (into runs/<run_name>/videos; MUJOCO_GL=egl)"""
     track: bool = False
     """if toggled, track the run with Weights & Biases, as CleanRL's --track does (SB3's tensorboard events are
     always written under runs/<run_name>; WANDB_MODE=offline needs no server)"""
@@ -93,6 +95,21 @@ def check_args(args):
         fail(f"--env-id {args.env_id}: action space {act_space} is not a Box (the baseline is for continuous control)")
     if not isinstance(obs_space, gym.spaces.Box) or len(obs_space.shape) != 1:
         fail(f"--env-id {args.env_id}: observation space {obs_space} is not a flat Box")
+
+
+def check_render(env_id):
+    """--capture-video: one line, not a traceback, where MuJoCo cannot render here (headless: MUJOCO_GL=egl)."""
+    try:
+        with warnings.catch_warnings():  # GLFW's warning would make the one line two
+            warnings.simplefilter("ignore")
+            env = gym.make(env_id, render_mode="rgb_array")
+            env.reset(seed=0)
+            env.render()
+            env.close()
+    except Exception as e:
+        print(f"{os.path.basename(sys.argv[0] or ALGO)}: error: --capture-video: {env_id} cannot render here "
+              f"({type(e).__name__}); for headless rendering set MUJOCO_GL=egl", file=sys.stderr, flush=True)
+        os._exit(2)  # not sys.exit: a half-made GL context's finalizers would print tracebacks on the way out
 
 
 class Agent(nn.Module):
@@ -210,7 +227,11 @@ if __name__ == "__main__":
     resumed = load_resume(args.resume) if args.resume else None
     if resumed:  # the run goes on with its own flags, in its own folder
         args = Args(**{**resumed["args"], "resume": args.resume})
+    if args.capture_video and "MUJOCO_GL" not in os.environ and not os.environ.get("DISPLAY"):
+        os.environ["MUJOCO_GL"] = "egl"  # headless rendering; MuJoCo reads it when check_args first imports it
     check_args(args)
+    if args.capture_video:
+        check_render(args.env_id)
     from stable_baselines3 import PPO
     from stable_baselines3.common.callbacks import BaseCallback
     from stable_baselines3.common.env_util import make_vec_env
@@ -224,7 +245,10 @@ if __name__ == "__main__":
     torch.set_num_threads(args.threads)
 
     # env setup: one env, VecNormalize on observations and rewards (the Zoo's normalize: true, its gamma)
-    envs = VecNormalize(make_vec_env(args.env_id, n_envs=1, seed=args.seed), gamma=ZOO["gamma"])
+    video = dict(env_kwargs={"render_mode": "rgb_array"},  # --capture-video: gymnasium's episode schedule
+                 wrapper_class=lambda env: gym.wrappers.RecordVideo(env, os.path.join(run_dir, "videos")))
+    envs = VecNormalize(make_vec_env(args.env_id, n_envs=1, seed=args.seed, **(video if args.capture_video else {})),
+                        gamma=ZOO["gamma"])
     model = PPO("MlpPolicy", envs, policy_kwargs={**POLICY, "activation_fn": nn.ReLU}, seed=args.seed, device="cpu",
                 verbose=0, **ZOO)
     if resumed:

@@ -52,6 +52,8 @@ class Args:
     """the W&B project of --track"""
     wandb_entity: Optional[str] = None
     """the W&B entity (team) of --track"""
+    capture_video: bool = False
+    """whether to capture videos of the agent's performances (env 0, into runs/<run_name>/videos; MUJOCO_GL=egl)"""
     save_model: bool = True
     """write the checkpoint runs/<run_name>/trident.pt"""
     checkpoint_every: int = 10
@@ -225,17 +227,35 @@ def check_env(env_id):
         fail(f"--env-id {env_id}: observation space {obs_space} is not a flat Box")
 
 
-def make_env(env_id):
+def check_render(env_id):
+    """--capture-video: one line, not a traceback, where MuJoCo cannot render here (headless: MUJOCO_GL=egl)."""
+    try:
+        with warnings.catch_warnings():  # GLFW's warning would make the one line two
+            warnings.simplefilter("ignore")
+            env = gym.make(env_id, render_mode="rgb_array")
+            env.reset(seed=0)
+            env.render()
+            env.close()
+    except Exception as e:
+        print(f"{os.path.basename(sys.argv[0] or ALGO)}: error: --capture-video: {env_id} cannot render here "
+              f"({type(e).__name__}); for headless rendering set MUJOCO_GL=egl", file=sys.stderr, flush=True)
+        os._exit(2)  # not sys.exit: a half-made GL context's finalizers would print tracebacks on the way out
+
+
+def make_env(env_id, video_dir=None):
     def thunk():
+        if video_dir:  # --capture-video, env 0: gymnasium's schedule (episodes 0, 1, 8, 27, ..., 1000, 2000, ...)
+            return gym.wrappers.RecordVideo(gym.make(env_id, render_mode="rgb_array", disable_env_checker=True),
+                                           video_dir)
         return gym.make(env_id, disable_env_checker=True)  # checked once by check_env
 
     return thunk
 
 
-def make_envs(env_id, num_envs, gamma):
+def make_envs(env_id, num_envs, gamma, video_dir=None):
     """Same-step autoreset: the obs after a done is the new episode's first, the finished episode's last is
     info["final_obs"] (gymnasium 1.x). No observation wrapper: normalization lives in the Agent (Alg. 1 note 1)."""
-    envs = gym.vector.SyncVectorEnv([make_env(env_id) for _ in range(num_envs)],
+    envs = gym.vector.SyncVectorEnv([make_env(env_id, video_dir if i == 0 else None) for i in range(num_envs)],
                                     autoreset_mode=gym.vector.AutoresetMode.SAME_STEP)
     envs = gym.wrappers.vector.RecordEpisodeStatistics(envs)  # raw returns, before reward scaling
     envs = gym.wrappers.vector.NormalizeReward(envs, gamma=gamma)
@@ -580,7 +600,11 @@ if __name__ == "__main__":
     if resumed:  # the run goes on with its own flags, in its own folder
         args = Args(**{**resumed["args"], "resume": args.resume})
     check_args(args)
+    if args.capture_video and "MUJOCO_GL" not in os.environ and not os.environ.get("DISPLAY"):
+        os.environ["MUJOCO_GL"] = "egl"  # headless rendering; MuJoCo reads it when check_env first imports it
     check_env(args.env_id)
+    if args.capture_video:
+        check_render(args.env_id)
     args.batch_size = args.num_envs * args.num_steps
     num_sequences = args.batch_size // args.seq_len
     sequences_per_minibatch = num_sequences // args.num_minibatches
@@ -613,7 +637,8 @@ if __name__ == "__main__":
     device = torch.device("cuda" if torch.cuda.is_available() and args.cuda else "cpu")
 
     # env setup
-    envs = make_envs(args.env_id, args.num_envs, args.gamma)
+    envs = make_envs(args.env_id, args.num_envs, args.gamma,
+                     os.path.join(run_dir, "videos") if args.capture_video else None)
     obs_dim, act_dim = envs.single_observation_space.shape[0], envs.single_action_space.shape[0]
     action_low, action_high = envs.single_action_space.low, envs.single_action_space.high
 

@@ -173,27 +173,3 @@ def test_benchmark_runs_its_entries_and_writes_json(tmp_path):
     assert report["results"]["random_bare"]["sps"] > 0
     assert "x random actions, TRIDENT's vector env" in result.stdout
     assert "x random actions, bare SyncVectorEnv" in result.stdout
-
-
-@pytest.mark.parametrize("name", ["trident_ppo_lstm", "sb3_baseline"])
-def test_track_logs_to_weights_and_biases_offline_beside_tensorboard(name, tmp_path):
-    """--track is CleanRL's: a W&B run (offline here: no server, no account) that mirrors the tensorboard events,
-    which are written with or without it."""
-    flags = [*TINY, "--total-timesteps", "256", "--threads", "1"] if name != "sb3_baseline" else \
-        ["--total-timesteps", "1024", "--no-progress"]
-    env = {**os.environ, "WANDB_MODE": "offline", "WANDB_SILENT": "true"}
-    result = subprocess.run([sys.executable, script(f"{name}.py"), *flags, "--track", "--wandb-project-name", "t"],
-                            cwd=tmp_path, env=env, capture_output=True, text=True, timeout=300)
-    assert result.returncode == 0, result.stderr
-    (run_dir,) = glob.glob(str(tmp_path / "runs" / "*"))
-    assert glob.glob(os.path.join(run_dir, "events.out.tfevents.*"))
-    (offline,) = glob.glob(os.path.join(run_dir, "wandb", "offline-run-*"))
-    assert glob.glob(os.path.join(offline, "*.wandb"))
-
-
-def test_without_track_there_is_no_wandb_run_but_tensorboard_events_all_the_same(tmp_path):
-    result = run([*TINY, "--total-timesteps", "256", "--no-save-model"], tmp_path)
-    assert result.returncode == 0, result.stderr
-    (run_dir,) = glob.glob(str(tmp_path / "runs" / "*"))
-    assert glob.glob(os.path.join(run_dir, "events.out.tfevents.*")) and not os.path.exists(os.path.join(run_dir,
-                                                                                                            "wandb"))

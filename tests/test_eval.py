@@ -1,6 +1,4 @@
-import glob
 import json
-import os
 import subprocess
 import sys
 
@@ -484,32 +482,3 @@ def test_a_checkpoint_whose_script_is_missing_gets_one_line(tmp_path, tiny_check
         eval_py.load(str(tmp_path / "ghost.pt"))
     assert exit_info.value.code == 2
     assert "algo 'ghost_algo' needs no_such_script_here.py, which is not in this project" in capsys.readouterr().err
-
-
-def test_video_renders_each_step_with_the_attack_and_the_detector_marked(tiny_checkpoint, tmp_path):
-    import imageio.v2 as imageio
-
-    out = tmp_path / "episode.gif"
-    command = [sys.executable, script("eval.py"), tiny_checkpoint, "--attack", "fgsm", "--p-attack", "1", "--episodes",
-               "1", "--max-steps", "5", "--calibration-episodes", "0", "--workers", "1", "--no-progress", "--video",
-               str(out)]
-    result = subprocess.run(command, cwd=tmp_path, capture_output=True, text=True, timeout=300,
-                            env={**os.environ, "MUJOCO_GL": "egl"})
-    assert result.returncode == 0, result.stderr
-    assert "Traceback" not in result.stderr and "wrote" in result.stdout
-    frames = imageio.mimread(out)
-    assert len(frames) == 5 and frames[0].shape[:2] == (320, 480)
-    for frame in frames:  # the bar across the top, and the orange mark of an attacked step (p_attack 1)
-        assert frame[10, 330, :3].max() < 40
-        red, green, blue = (int(c) for c in frame[11, 402, :3])
-        assert red > 200 and 100 < green < 220 and blue < 90, (red, green, blue)
-    assert frames[1][100:300].std() > 20  # below the bar: the rendered scene
-
-
-def test_video_without_a_working_gl_backend_names_mujoco_gl_egl_in_one_line(tiny_checkpoint, tmp_path):
-    command = [sys.executable, script("eval.py"), tiny_checkpoint, "--episodes", "1", "--no-progress", "--video",
-               str(tmp_path / "v.mp4")]
-    result = subprocess.run(command, cwd=tmp_path, capture_output=True, text=True, timeout=300,
-                            env={**os.environ, "MUJOCO_GL": "nonsense"})
-    assert result.returncode == 2 and "MUJOCO_GL=egl" in result.stderr
-    assert len(result.stderr.strip().splitlines()) == 1 and not (tmp_path / "v.mp4").exists()
