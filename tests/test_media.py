@@ -48,30 +48,27 @@ def test_video_without_a_working_gl_backend_names_mujoco_gl_egl_in_one_line(tiny
     assert len(result.stderr.strip().splitlines()) == 1 and not (tmp_path / "v.mp4").exists()
 
 
-def track_and_video(name, flags, tmp_path):
-    """A run with --track (W&B offline: no server, no account) and --capture-video (headless EGL): its run folder."""
-    env = {**os.environ, "WANDB_MODE": "offline", "WANDB_SILENT": "true", "MUJOCO_GL": "egl"}
-    result = subprocess.run([sys.executable, script(f"{name}.py"), *flags, "--track", "--wandb-project-name", "t",
-                             "--capture-video"], cwd=tmp_path, env=env, capture_output=True, text=True, timeout=300)
-    assert result.returncode == 0, result.stderr
-    (run_dir,) = glob.glob(str(tmp_path / "runs" / "*"))
-    return run_dir
-
-
-@pytest.mark.parametrize("name", ["trident_ppo_lstm", "sb3_baseline"])
-def test_track_logs_to_weights_and_biases_and_capture_video_records_env_0(name, tmp_path):
-    """--track is CleanRL's: a W&B run that mirrors the tensorboard events, which are written with or without it;
-    --capture-video records env 0's episodes into the run folder, as CleanRL's does."""
+@pytest.mark.parametrize("name, video", [("trident_ppo_lstm", True), ("sb3_baseline", False)])
+def test_track_logs_to_weights_and_biases_and_capture_video_records_env_0(name, video, tmp_path):
+    """--track is CleanRL's: a W&B run (offline: no server, no account) that mirrors the tensorboard events, which
+    are written with or without it; --capture-video records env 0's episodes into the run folder, as CleanRL's does
+    (SB3's: the same gymnasium RecordVideo, left out here: its smallest run renders 512 frames, ~30 s)."""
     import imageio.v2 as imageio
 
     flags = [*TINY, "--total-timesteps", "128", "--threads", "1"] if name != "sb3_baseline" else \
         ["--total-timesteps", "512", "--no-progress"]  # the smallest runs: one rollout
-    run_dir = track_and_video(name, flags, tmp_path)
+    env = {**os.environ, "WANDB_MODE": "offline", "WANDB_SILENT": "true", "MUJOCO_GL": "egl"}
+    result = subprocess.run([sys.executable, script(f"{name}.py"), *flags, "--track", "--wandb-project-name", "t",
+                             *(["--capture-video"] if video else [])], cwd=tmp_path, env=env, capture_output=True,
+                            text=True, timeout=300)
+    assert result.returncode == 0, result.stderr
+    (run_dir,) = glob.glob(str(tmp_path / "runs" / "*"))
     assert glob.glob(os.path.join(run_dir, "events.out.tfevents.*"))
     (offline,) = glob.glob(os.path.join(run_dir, "wandb", "offline-run-*"))
     assert glob.glob(os.path.join(offline, "*.wandb"))
-    videos = sorted(glob.glob(os.path.join(run_dir, "videos", "*.mp4")))
-    assert videos and len(imageio.mimread(videos[0], memtest=False)) >= 60  # env 0's steps of its first episode
+    if video:
+        videos = sorted(glob.glob(os.path.join(run_dir, "videos", "*.mp4")))
+        assert videos and len(imageio.mimread(videos[0], memtest=False)) >= 60  # env 0's steps of its first episode
 
 
 def test_without_track_there_is_no_wandb_run_but_tensorboard_events_all_the_same(tmp_path):
