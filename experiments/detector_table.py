@@ -1,7 +1,7 @@
 """The detector tables of docs/detector.md: per model and attack, the return, the recall (or the share of steps
 flagged where nothing attacked) at eval.py's calibrated threshold and at the threshold calibrated on noisy clean
 steps (eval.py --calibration-noise), and the return with each repair (--correct) beside the return without it on
-the same episodes; then one line per arm (the jobs of one script and flags), its seeds averaged: the issue's goals
+the same episodes; then one line per arm (the jobs of one script and flags), its seeds averaged: the project's goals
 side by side for the paper's detector, the mixture and the mixture with each piece removed or added.
 
     python experiments/detector_table.py results/sweeps/paper/trident_ppo_lstm__HalfCheetah-v5__default__seed1 \\
@@ -29,7 +29,7 @@ ATTACK_LABELS = ("main", "noise", "strong")
 REPAIRS = ("project", "predict")
 NOISE_CALIBRATED = "noisecal"
 ORDER = ("fgsm", "pgd", "random", "mad", "adaptive", "gaussian", "none")
-GOAL_ATTACKS = ("fgsm", "pgd", "random", "mad")  # the issue's goal: recall >= 90% for each
+GOAL_ATTACKS = ("fgsm", "pgd", "random", "mad")  # our goal: recall >= 90% for each
 
 
 @dataclass

@@ -1,4 +1,4 @@
-"""The study behind the PPO defaults of trident_ppo_lstm.py (issue: defaults chosen by measurement).
+"""The study behind the PPO defaults of trident_ppo_lstm.py (defaults chosen by measurement).
 
     python experiments/tune_defaults.py --round 1            # train + score each variant (sweep 'tuning')
     python experiments/tune_defaults.py --round 1 --report   # table results/tuning/round1.json and its plot
@@ -6,7 +6,7 @@
 
 A small explicit grid, one knob changed at a time from the defaults, on training seeds the reported tables do not
 use, each trial scored by eval.py on held-out episode seeds (3,000,000 + k; the reported tables use 1,000,000 + k):
-30 clean and 30 FGSM episodes (eps 0.15, p 0.3). A failed episode is one with a return under 3,500 (the issue's
+30 clean and 30 FGSM episodes (eps 0.15, p 0.3). A failed episode is one with a return under 3,500 (the project's
 floor; in HalfCheetah they are the cheetah flipping onto its back or stalling, see experiments/failed_episodes.py).
 """
 import json
