@@ -1,13 +1,18 @@
-"""How well can any per-step detector tell eval.py's `random` attack from its `gaussian` sensor noise?
+"""How well can a per-step detector tell eval.py's `random` attack from its `gaussian` sensor noise?
 
     python experiments/noise_bound.py --json results/detector/noise_bound.json
 
 random: delta uniform in the eps box; gaussian: delta ~ N(0, noise_std^2) per dim, clipped to the box. Give the
-detector the perturbation itself (a perfect prediction of the next observation). Inside the box the likelihood
-ratio of the two is exp(sum_i delta_i^2 / (2 noise_std^2)) times a constant, so the best test flags when the energy
-sum_i (delta_i / eps)^2 is high (Neyman-Pearson; the clipped noise's atoms at the box's faces are set aside: any
-prediction error blurs them). This prints that test's recall on `random` at each rate of flagged noise steps: an
-upper bound for the residual detector, which sees the perturbation through its prediction error.
+detector the perturbation itself (a perfect prediction of the next observation), one step at a time. The
+clipped noise puts mass on the box's faces (a coordinate exactly at +-eps: at noise_std = eps/2 about 55% of its
+vectors have one), where the uniform attack has none: such a step is surely noise. Everywhere else the
+likelihood ratio of the two is exp(sum_i delta_i^2 / (2 noise_std^2)) times a constant. So the Neyman-Pearson
+test, the best there is for one step's perturbation, never flags a vector with a coordinate on a face and flags
+the others when their energy sum_i (delta_i / eps)^2 is high. This prints its recall on `random` at each rate of
+flagged noise steps, and beside it the energy test that ignores the faces (what a detector gets once any
+prediction error blurs them). Both are bounds only for a memoryless test of the current step: a recurrent
+detector that sees noise at every step and an attack at 30% of them could also tell noisy episodes from
+attacked ones.
 """
 import json
 import os
@@ -38,16 +43,22 @@ def main(args):
     uniform = rng.uniform(-1, 1, (args.samples, args.obs_dim))  # in units of eps
     noise = np.clip(rng.normal(0, args.noise_ratio, (args.samples, args.obs_dim)), -1, 1)
     energy_attack, energy_noise = (uniform**2).sum(1), (noise**2).sum(1)
+    on_a_face = (np.abs(noise) == 1.0).any(1)  # the clipped noise's atoms; the uniform attack never lands there
+    score_noise = np.where(on_a_face, -np.inf, energy_noise)  # Neyman-Pearson: a face means noise
     rows = []
+    print(f"noise vectors with a coordinate on the box's face: {100 * on_a_face.mean():.1f}%")
     for flagged_noise in (0.01, 0.05, 0.10, 0.20, 0.30, 0.50):
-        threshold = np.quantile(energy_noise, 1 - flagged_noise)
-        rows.append({"noise_flagged": flagged_noise, "random_recall": float((energy_attack > threshold).mean())})
-        recall = 100 * rows[-1]["random_recall"]
-        print(f"noise steps flagged {100 * flagged_noise:4.0f}%: best recall on random {recall:.1f}%")
+        best = np.quantile(score_noise, 1 - flagged_noise, method="higher")
+        energy_only = np.quantile(energy_noise, 1 - flagged_noise)
+        rows.append({"noise_flagged": flagged_noise, "random_recall": float((energy_attack > best).mean()),
+                     "random_recall_energy_only": float((energy_attack > energy_only).mean())})
+        print(f"noise steps flagged {100 * flagged_noise:4.0f}%: best recall on random "
+              f"{100 * rows[-1]['random_recall']:.1f}% (the energy alone: "
+              f"{100 * rows[-1]['random_recall_energy_only']:.1f}%)")
     if args.json:
         os.makedirs(os.path.dirname(os.path.abspath(args.json)), exist_ok=True)
         with open(args.json, "w") as f:
-            json.dump({"args": vars(args), "curve": rows}, f, indent=1)
+            json.dump({"args": vars(args), "noise_on_a_face": float(on_a_face.mean()), "curve": rows}, f, indent=1)
     return rows
 
 

@@ -220,3 +220,17 @@ def test_a_flip_is_the_torso_pitch_passing_a_right_angle():
     assert row["velocity_after"] == pytest.approx(obs[first:, failed_episodes.VELOCITY].mean())
     upright = failed_episodes.describe({"observations": list(obs[:100]), "ret": 4000.0, "length": 100})[0]
     assert not upright["flipped"] and upright["flip_step"] is None
+
+
+def test_the_noise_bound_uses_the_clipped_noises_faces_and_beats_the_energy_alone(tmp_path):
+    """A step with a coordinate exactly on the box's face is surely noise (the uniform attack never lands there):
+    the Neyman-Pearson test uses that, so it catches at least as much of `random` as the energy test at every
+    rate, and the share of such noise vectors is 1 - (1 - 2 Phi(-eps / noise_std))^obs_dim."""
+    import noise_bound
+
+    rows = noise_bound.main(noise_bound.Args(samples=40_000, json=str(tmp_path / "bound.json")))
+    for row in rows:
+        assert row["random_recall"] >= row["random_recall_energy_only"]
+    assert rows[1]["random_recall"] > 0.75 > 0.5 > rows[1]["random_recall_energy_only"]  # 5% of noise flagged
+    faces = json.loads((tmp_path / "bound.json").read_text())["noise_on_a_face"]
+    assert faces == pytest.approx(1 - (1 - 2 * stats.norm.cdf(-2.0)) ** 17, abs=0.01)
