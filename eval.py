@@ -740,7 +740,8 @@ def main(args):
             fail(f"--correct {args.correct}: {path} has no detector that predicts the observation to repair with")
     report = {"eval_args": asdict(args), "eval_py": version(), "checkpoints": []}
     noise_std_at = lambda eps: args.noise_std if args.noise_std is not None else eps / 2  # noqa: E731
-    pool = make_pool(args.workers)
+    most_blocks = math.ceil(max(args.episodes, args.calibration_episodes) / args.block_size)
+    pool = make_pool(min(args.workers, most_blocks))  # no idle processes to start for a few episodes
     try:
         for path, agent, checkpoint in loaded:
             report["checkpoints"].append(evaluate_checkpoint(args, path, agent, checkpoint, noise_std_at, pool))
