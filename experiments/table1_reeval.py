@@ -76,11 +76,23 @@ def main():
         lines.append(f"| {s['algo']} | {s['attack']} | {', '.join(map(str, s['seeds']))} | {s['old_mean']:.1f} ± "
                      f"{s['old_std']:.1f} | {s['new_mean']:.1f} ± {s['new_std']:.1f} | "
                      f"{'yes' if s['inside_old_runs'] else 'no'} |")
+    tests = []  # Welch's t-test on the new run means, TRIDENT against SB3, per attack
+    for attack in ("fgsm", "none"):
+        groups = [[r["new_mean"] for r in arms.get((algo, attack), [])]
+                  for algo in ("trident_ppo_lstm", "sb3_baseline")]
+        if all(len(g) >= 2 for g in groups):
+            from scipy import stats
+
+            result = stats.ttest_ind(*groups, equal_var=False)
+            tests.append({"attack": attack, "t": float(result.statistic), "p": float(result.pvalue),
+                          "ratio": float(np.mean(groups[0]) / np.mean(groups[1]))})
+            lines.append(f"\nWelch, TRIDENT against SB3 PPO, {attack}: t {result.statistic:.2f}, "
+                         f"p {result.pvalue:.3f}; TRIDENT's mean is {tests[-1]['ratio']:.2f}x SB3's")
     os.makedirs(os.path.dirname(os.path.abspath(args.out)), exist_ok=True)
     with open(f"{args.out}.md", "w") as f:
         f.write("\n".join(lines) + "\n")
     with open(f"{args.out}.json", "w") as f:
-        json.dump({"new": args.new, "models": models, "summary": summary}, f, indent=1)
+        json.dump({"new": args.new, "models": models, "summary": summary, "welch": tests}, f, indent=1)
     print("\n".join(lines))
 
 

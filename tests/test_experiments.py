@@ -234,3 +234,30 @@ def test_the_noise_bound_uses_the_clipped_noises_faces_and_beats_the_energy_alon
     assert rows[1]["random_recall"] > 0.75 > 0.5 > rows[1]["random_recall_energy_only"]  # 5% of noise flagged
     faces = json.loads((tmp_path / "bound.json").read_text())["noise_on_a_face"]
     assert faces == pytest.approx(1 - (1 - 2 * stats.norm.cdf(-2.0)) ** 17, abs=0.01)
+
+
+def test_the_table1_and_strong_attack_tables_are_recomputed_from_the_committed_files(tmp_path, monkeypatch):
+    """experiments/table1_reeval.py and strong_table.py on the committed eval files: every model matched with its
+    old evaluation on the same episodes, and the Welch test and the same-episode changes recomputed here."""
+    import strong_table
+    import table1_reeval
+
+    results = Path(ROOT) / "results"
+    monkeypatch.setattr(sys, "argv", ["table1_reeval.py", str(results / "table1_blocks" / "trident.json"),
+                                      str(results / "table1_blocks" / "sb3.json"), "--out", str(tmp_path / "t1")])
+    table1_reeval.main()
+    table = json.loads((tmp_path / "t1.json").read_text())
+    assert len(table["models"]) == 16 and all(m["inside_old_spread"] for m in table["models"])
+    trident = [m["new_mean"] for m in table["models"] if m["algo"] == "trident_ppo_lstm" and m["attack"] == "fgsm"]
+    sb3 = [m["new_mean"] for m in table["models"] if m["algo"] == "sb3_baseline" and m["attack"] == "fgsm"]
+    (fgsm,) = [t for t in table["welch"] if t["attack"] == "fgsm"]
+    assert fgsm["p"] == pytest.approx(stats.ttest_ind(trident, sb3, equal_var=False).pvalue)
+    monkeypatch.setattr(sys, "argv", ["strong_table.py", str(results / "strong_pgd" / "default_seed1.json"),
+                                      "--out", str(tmp_path / "strong")])
+    strong_table.main()
+    (model,) = json.loads((tmp_path / "strong.json").read_text())["models"]
+    report = json.loads((results / "strong_pgd" / "default_seed1.json").read_text())["checkpoints"][0]["results"]
+    rows = {r["attack"]: r for r in report}
+    pgd = next(r for r in model["rows"] if r["source"] == "now" and r["attack"] == "pgd")
+    clean = np.mean(rows["none"]["returns"])
+    assert pgd["vs_clean"] == pytest.approx((rows["pgd"]["mean"] - clean) / clean)
