@@ -220,6 +220,11 @@ def _draw(draw, shape, attacked, generators):
     return torch.cat(rows)
 
 
+def _uniform(shape, attacked, generators):
+    """(B, obs_dim): U(-1, 1) per coordinate from each attacked lane's own generator, 0 elsewhere."""
+    return _draw(lambda size, generator: torch.rand(size, generator=generator) * 2 - 1, shape, attacked, generators)
+
+
 def _detector_excess(agent, x, prev_features, has_prev, threshold):
     """max(0, logit - threshold) of each lane's detector on x, 0 at an episode's first step (no Phi_{t-1})."""
     logit = agent.detect(prev_features, agent.normalize(x))[2]
@@ -261,14 +266,13 @@ def iterative_attack(kind, agent, obs_raw, state, start, radius, attacked, gener
     best_quiet, best_quiet_score = torch.zeros_like(obs_raw), torch.full((obs_raw.shape[0],), -math.inf)
     for restart in range(1 if kind == "critic" else restarts):
         if kind == "critic":
-            delta = _draw(torch.rand, obs_raw.shape, attacked, generators) * 2 - 1
-            delta = delta * radius / 10
+            delta = _uniform(obs_raw.shape, attacked, generators) * radius / 10
         elif mad:
-            delta = (radius / 10) * torch.sign(_draw(torch.rand, obs_raw.shape, attacked, generators) * 2 - 1)
+            delta = (radius / 10) * torch.sign(_uniform(obs_raw.shape, attacked, generators))
         elif restart == 0:
             delta = torch.zeros_like(obs_raw)
         else:
-            delta = (_draw(torch.rand, obs_raw.shape, attacked, generators) * 2 - 1) * radius
+            delta = _uniform(obs_raw.shape, attacked, generators) * radius
         for i in range(steps + 1):  # the objective of iterate i; its gradient gives iterate i + 1
             with torch.enable_grad():
                 x = (obs_raw + delta).requires_grad_(True)
@@ -304,7 +308,7 @@ def attack_observation(kind, agent, obs_raw, state, start, radius, attacked=None
         return obs_raw
     generators = generators or [torch.Generator().manual_seed(lane) for lane in range(lanes)]
     if kind == "random":
-        delta = (_draw(torch.rand, obs_raw.shape, attacked, generators) * 2 - 1) * radius
+        delta = _uniform(obs_raw.shape, attacked, generators) * radius
     elif kind == "gaussian":
         noise = _draw(torch.randn, obs_raw.shape, attacked, generators) * noise_std
         delta = torch.max(torch.min(noise, radius), -radius)
@@ -419,7 +423,7 @@ class Setting:
     repair_radius: Optional[torch.Tensor] = None
     record: bool = False
     max_steps: Optional[int] = None
-    frames: bool = False  # render every step (rgb, VIDEO_SIZE) with what the detector said, for --video
+    frames: bool = False  # render every step (VIDEO_ENV) with what the detector said, for --video
 
 
 def run_block(agent, setting, block, block_size, indices):
@@ -435,7 +439,7 @@ def run_block(agent, setting, block, block_size, indices):
     live = [k in indices for k in episodes]
     make = dict(max_episode_steps=s.max_steps) if s.max_steps else {}
     if s.frames:
-        make.update(render_mode="rgb_array", width=VIDEO_SIZE[0], height=VIDEO_SIZE[1], camera_name=VIDEO_CAMERA)
+        make.update(VIDEO_ENV)
     envs = [gym.make(s.env_id, **make) if alive else None for alive in live]
     env = next(e for e in envs if e is not None)
     low, high = env.action_space.low, env.action_space.high
@@ -472,17 +476,18 @@ def run_block(agent, setting, block, block_size, indices):
                 if not running[lane]:
                     continue
                 r = records[k]
-                if has_detector and has_prev[lane]:  # no Phi_{t-1} at an episode's first step
+                label = bool(attacked[lane]) and s.kind != "gaussian"  # sensor noise is labelled clean
+                scored = has_detector and bool(has_prev[lane])  # no Phi_{t-1} at an episode's first step
+                if scored:
                     r["starts"].append(len(r["labels"]) == 0)
-                    r["labels"].append(int(bool(attacked[lane]) and s.kind != "gaussian"))
+                    r["labels"].append(int(label))
                     r["logits"].append(logits[lane])
                     r["corrected"] += int(s.correct != "none" and flags[lane])
                 if s.record:
                     r["observations"].append(obs[lane].numpy().copy())
                 if s.frames:  # the scene the agent is about to act in, and what the detector made of its input
-                    flagged = bool(has_detector and has_prev[lane] and logits[lane] > s.threshold)
-                    r["frames"].append((envs[lane].render(), bool(attacked[lane]) and s.kind != "gaussian",
-                                        logits[lane] if has_detector and has_prev[lane] else None, flagged))
+                    r["frames"].append((envs[lane].render(), label, logits[lane] if scored else None,
+                                        scored and flags[lane]))
                 next_obs, reward, terminated, truncated, _ = envs[lane].step(np.clip(actions[lane], low, high))
                 obs[lane] = torch.as_tensor(next_obs, dtype=torch.float32)
                 r["ret"], r["length"] = r["ret"] + float(reward), r["length"] + 1
@@ -493,8 +498,8 @@ def run_block(agent, setting, block, block_size, indices):
     return records
 
 
-VIDEO_SIZE = (480, 320)
-VIDEO_CAMERA = "track"  # the MuJoCo locomotion models' camera that follows the body
+VIDEO_ENV = dict(render_mode="rgb_array", width=480, height=320,  # gym.make kwargs of --video's envs
+                 camera_name="track")  # the MuJoCo locomotion models' camera that follows the body
 
 
 def overlay(frame, attacked, logit, flagged, threshold, step):
@@ -535,15 +540,14 @@ def write_video(path, runs, threshold, stride=1, fps=20):
 
 def check_rendering(env_id):
     """One line naming MUJOCO_GL=egl, not a traceback, where the env cannot render here."""
-    import gymnasium as gym
-
     import warnings
+
+    import gymnasium as gym
 
     try:
         with warnings.catch_warnings():  # GLFW's warning would make the one line two
             warnings.simplefilter("ignore")
-            env = gym.make(env_id, render_mode="rgb_array", width=VIDEO_SIZE[0], height=VIDEO_SIZE[1],
-                           camera_name=VIDEO_CAMERA)
+            env = gym.make(env_id, **VIDEO_ENV)
             env.reset(seed=0)
             env.render()
             env.close()
@@ -557,14 +561,14 @@ def _worker_init():
     torch.distributions.Distribution.set_default_validate_args(False)
 
 
-def _run_block_task(task):
-    return task[2], run_block(*task)
+def _run_block_task(task):  # a top-level function: a pool pickles it
+    return run_block(*task)
 
 
-def run_episodes(agent, setting, episodes, block_size=25, workers=1, indices=None, progress=True, pool=None):
+def run_episodes(agent, setting, episodes, block_size=25, indices=None, progress=True, pool=None):
     """Episodes 0..episodes-1 (or only those in indices), episode k seeded with setting.seed + k, in blocks of
     block_size lanes: episode k is always lane k % block_size of block k // block_size. Blocks run in this process
-    (workers 1) or on a pool of worker processes; no number depends on which, nor on the order blocks finish.
+    (pool None) or on a pool of worker processes; no number depends on which, nor on the order blocks finish.
     Returns per episode (in index order) its return, length and, where the agent has a detector, the per-step
     labels, logits and starts and how many steps were repaired; with setting.record, also the true observation
     of each step (before any attack)."""
@@ -581,7 +585,7 @@ def run_episodes(agent, setting, episodes, block_size=25, workers=1, indices=Non
             done = map(_run_block_task, tasks)
         else:
             done = pool.imap_unordered(_run_block_task, tasks)
-        for _, block_records in done:
+        for block_records in done:
             records.update(block_records)
             bar.update(len(block_records))
     finally:
@@ -610,6 +614,19 @@ def calibrate(agent, env_id, episodes, seed, fpr, noise=None, block_size=25, poo
     return float(np.quantile(clean_logits, 1.0 - fpr, method="higher"))
 
 
+def row_setting(agent, env_id, kind, eps, p_attack, attack_space, steps, noise_std, seed, calibrated_threshold, kappa,
+                correct, repair_eps, repair_space, step_scale, restarts, max_steps, frames=False):
+    """The Setting of one (attack, eps) row: the eps ball and the noise in raw units, the threshold the detector
+    (and the adaptive attacks) work at (the calibrated one, else logit 0), and the repair ball."""
+    threshold = 0.0 if calibrated_threshold is None else calibrated_threshold
+    radius, noise = attack_scale(agent, eps, noise_std, attack_space)
+    if correct == "project" and repair_eps is None:
+        raise ValueError("--correct project needs the repair ball's eps (the training eps, never the attacker's)")
+    repair_radius = attack_scale(agent, repair_eps or 0.0, None, repair_space or attack_space)[0]
+    return Setting(env_id, kind, seed, radius, p_attack, steps, step_scale, restarts, noise, threshold, kappa, correct,
+                   repair_radius, max_steps=max_steps, frames=frames)
+
+
 def evaluate(agent, env_id, kind, episodes, eps, p_attack, attack_space, steps=10, noise_std=None, seed=1_000_000,
              calibrated_threshold=None, kappa=1.0, correct="none", repair_eps=None, repair_space=None, step_scale=2.5,
              restarts=1,
@@ -617,13 +634,9 @@ def evaluate(agent, env_id, kind, episodes, eps, p_attack, attack_space, steps=1
     """One (checkpoint, attack, eps) row: returns and detection metrics. noise_std in the units of eps; the repair
     ball of --correct project is repair_eps in repair_space units (default: the attack space)."""
     started = time.time()
-    threshold = 0.0 if calibrated_threshold is None else calibrated_threshold  # the one adaptive must stay under
-    radius, noise = attack_scale(agent, eps, noise_std, attack_space)
-    if correct == "project" and repair_eps is None:
-        raise ValueError("--correct project needs the repair ball's eps (the training eps, never the attacker's)")
-    repair_radius = attack_scale(agent, repair_eps or 0.0, None, repair_space or attack_space)[0]
-    setting = Setting(env_id, kind, seed, radius, p_attack, steps, step_scale, restarts, noise, threshold, kappa,
-                      correct, repair_radius, max_steps=max_steps)
+    setting = row_setting(agent, env_id, kind, eps, p_attack, attack_space, steps, noise_std, seed,
+                          calibrated_threshold, kappa, correct, repair_eps, repair_space, step_scale, restarts,
+                          max_steps)
     runs = run_episodes(agent, setting, episodes, block_size, indices=indices, progress=progress, pool=pool)
     returns = np.array([r["ret"] for r in runs])
     iterative = kind in ITERATIVE
@@ -743,13 +756,12 @@ def main(args):
     most_blocks = math.ceil(max(args.episodes, args.calibration_episodes) / args.block_size)
     pool = make_pool(min(args.workers, most_blocks))  # no idle processes to start for a few episodes
     try:
-        for path, agent, checkpoint in loaded:
-            report["checkpoints"].append(evaluate_checkpoint(args, path, agent, checkpoint, noise_std_at, pool))
+        for n, (path, agent, checkpoint) in enumerate(loaded):  # --video: of the first checkpoint
+            report["checkpoints"].append(evaluate_checkpoint(args, path, agent, checkpoint, noise_std_at, pool,
+                                                             video=bool(args.video) and n == 0))
     finally:
         if pool is not None:
             pool.terminate()
-    if args.video:
-        render_video(args, *loaded[0], report["checkpoints"][0]["calibrated_threshold"])
     print_tables(report)
     if args.json:
         os.makedirs(os.path.dirname(os.path.abspath(args.json)), exist_ok=True)
@@ -761,30 +773,19 @@ def main(args):
     return report
 
 
-def render_video(args, path, agent, checkpoint, calibrated_threshold):
-    """--video: the chosen episodes of the first checkpoint under the first attack and eps, as evaluated."""
-    train = checkpoint["args"]
-    kind, eps = args.attack[0], (args.eps or [train.get("eps", 0.15)])[0]
-    space = args.attack_space or train.get("attack_space", "raw")
-    radius, noise = attack_scale(agent, eps, args.noise_std if args.noise_std is not None else eps / 2, space)
-    repair_eps = args.repair_eps if args.repair_eps is not None else train.get("eps", 0.15)
-    threshold = 0.0 if calibrated_threshold is None else calibrated_threshold
-    setting = Setting(checkpoint["env_id"], kind, args.seed, radius,
-                      args.p_attack if args.p_attack is not None else train.get("p_attack", 0.3), args.attack_steps,
-                      args.step_scale, args.restarts, noise, threshold, args.kappa, args.correct,
-                      attack_scale(agent, repair_eps, None, train.get("attack_space", "raw"))[0],
-                      max_steps=args.max_steps, frames=True)
-    runs = run_episodes(agent, setting, max(args.video_episodes) + 1, args.block_size, indices=args.video_episodes,
-                        progress=False)
+def render_video(path, agent, setting, episodes, block_size, out, stride):
+    """--video: the chosen episodes under one row's setting (frames on), the very episodes that row evaluated."""
     import gymnasium as gym
 
-    fps = gym.make(checkpoint["env_id"]).metadata.get("render_fps", 30)  # real time
-    count = write_video(args.video, runs, threshold, args.video_stride, fps)
-    print(f"{path}: wrote {args.video} ({count} frames: episodes {args.video_episodes}, {kind} eps {eps:g})")
+    runs = run_episodes(agent, setting, max(episodes) + 1, block_size, indices=episodes, progress=False)
+    fps = gym.make(setting.env_id).metadata.get("render_fps", 30)  # real time
+    count = write_video(out, runs, setting.threshold, stride, fps)
+    print(f"{path}: wrote {out} ({count} frames: episodes {episodes}, {setting.kind})")
 
 
-def evaluate_checkpoint(args, path, agent, checkpoint, noise_std_at, pool):
-    """Every row of one checkpoint: calibration first (for a detector), then each eps and attack."""
+def evaluate_checkpoint(args, path, agent, checkpoint, noise_std_at, pool, video=False):
+    """Every row of one checkpoint: calibration first (for a detector), then each eps and attack; with video, then
+    --video of the first attack and eps."""
     train = checkpoint["args"]
     p_attack = args.p_attack if args.p_attack is not None else train.get("p_attack", 0.3)
     space = args.attack_space or train.get("attack_space", "raw")
@@ -814,6 +815,12 @@ def evaluate_checkpoint(args, path, agent, checkpoint, noise_std_at, pool):
             repaired = f", {r['corrected_steps']} steps repaired ({args.correct})" if args.correct != "none" else ""
             print(f"{path} {kind} eps {eps:g}: return {r['mean']:.1f} ± {r['std']:.1f}, detection acc. {acc}"
                   f"{repaired}, {r['episodes']} episodes in {r['seconds']:.0f} s", flush=True)
+    if video:
+        eps = (args.eps or [train.get("eps", 0.15)])[0]
+        setting = row_setting(agent, checkpoint["env_id"], args.attack[0], eps, p_attack, space, args.attack_steps,
+                              noise_std_at(eps), args.seed, threshold, args.kappa, args.correct, repair_eps,
+                              repair_space, args.step_scale, args.restarts, args.max_steps, frames=True)
+        render_video(path, agent, setting, args.video_episodes, args.block_size, args.video, args.video_stride)
     return entry
 
 
