@@ -40,6 +40,8 @@ import numpy as np
 import torch
 import tyro
 
+import plumbing
+
 # algo recorded in a checkpoint -> the script that defines its Agent and load_agent
 SCRIPTS = {name: name for name in ("trident_ppo_lstm", "ff_ablation", "nodetect_ablation", "sb3_baseline",
                                     "trident_mixture")}
@@ -825,25 +827,14 @@ def evaluate_checkpoint(args, path, agent, checkpoint, noise_std_at, pool, video
 
 
 def parse_args(argv=None):
-    """tyro.cli(Args), with a parse error (a wrong type, an unknown flag) cut from tyro's box to its first line."""
-    import contextlib
-    import io
-
+    """tyro.cli(Args), a parse error cut to one line (plumbing.parse_args); the flags that are gone say what
+    replaced them."""
     argv = sys.argv[1:] if argv is None else argv
     for gone in ("--num-envs", "--threads"):
         if any(a == gone or a.startswith(f"{gone}=") for a in argv):
             fail(f"{gone} is gone: episodes run in blocks of --block-size lanes, on --workers processes of one "
                  "thread each")
-    box = io.StringIO()
-    try:
-        with contextlib.redirect_stderr(box):
-            return tyro.cli(Args, args=argv)
-    except SystemExit as e:
-        lines = [line.strip(" │╭╮╰╯─|") for line in box.getvalue().splitlines()]  # rich or ASCII box
-        if e.code and any(lines[1:]):
-            fail(next(line for line in lines[1:] if any(c.isalnum() for c in line)))
-        sys.stderr.write(box.getvalue())
-        raise
+    return plumbing.parse_args(Args, argv)
 
 
 if __name__ == "__main__":

@@ -3,28 +3,19 @@
 # Paper: "TRIDENT: Integrating Predictive Residual Detection into Recurrent PPO for Adversarial
 # Robustness" (Gade et al.); the specification is Algorithm 1 in its Appendix A.2 ("Alg. 1 l.N" below).
 # A copy of trident_ppo_lstm.py changed only where the ablation differs: `diff` the two files to see it.
-import contextlib
-import io
-import math
 import os
 import random
-import sys
 import time
-import warnings
-from dataclasses import asdict, dataclass
+from dataclasses import dataclass
 from typing import Literal, Optional
 
 import gymnasium as gym
 import numpy as np
 import torch
 import torch.nn as nn
-import tyro
 from torch.distributions import Normal
 
-try:  # optional, beside this file: a faster rollout step and unroll that check themselves against the code below
-    import accel
-except ImportError:
-    accel = None
+import plumbing
 
 ALGO = "nodetect_ablation"
 
@@ -120,88 +111,6 @@ class Args:
     """the mini-batch size in samples (computed in runtime)"""
     num_iterations: int = 0
     """the number of iterations (computed in runtime)"""
-
-
-def fail(message):
-    """Bad input: one line naming the problem, exit status 2, no traceback."""
-    print(f"{os.path.basename(sys.argv[0] or ALGO)}: error: {message}", file=sys.stderr)
-    sys.exit(2)
-
-
-def parse_args():
-    """tyro.cli(Args), with a parse error (a wrong type, an unknown flag) cut from tyro's box to its first line."""
-    box = io.StringIO()
-    try:
-        with contextlib.redirect_stderr(box):
-            return tyro.cli(Args)
-    except SystemExit as e:
-        lines = [line.strip(" │╭╮╰╯─|") for line in box.getvalue().splitlines()]  # rich or ASCII box
-        if e.code and any(lines[1:]):
-            fail(next(line for line in lines[1:] if any(c.isalnum() for c in line)))
-        sys.stderr.write(box.getvalue())
-        raise
-
-
-def check_args(args):
-    if not (math.isfinite(args.eps) and args.eps >= 0):  # also refuses nan and inf
-        fail(f"--eps must be a finite number >= 0, got {args.eps}")
-    if not 0.0 <= args.p_attack <= 1.0:
-        fail(f"--p-attack must be in [0, 1], got {args.p_attack}")
-    for name in ("num_envs", "num_steps", "seq_len", "num_minibatches", "update_epochs", "hidden", "threads"):
-        if getattr(args, name) < 1:
-            fail(f"--{name.replace('_', '-')} must be >= 1, got {getattr(args, name)}")
-    if args.num_steps % args.seq_len != 0:
-        fail(f"--seq-len {args.seq_len} must divide --num-steps {args.num_steps}")
-    num_sequences = args.num_envs * args.num_steps // args.seq_len
-    if num_sequences % args.num_minibatches != 0:
-        fail(f"--num-minibatches {args.num_minibatches} must divide the {num_sequences} sequences "
-             f"(num_envs * num_steps / seq_len)")
-    if args.total_timesteps < args.num_envs * args.num_steps:
-        fail(f"--total-timesteps {args.total_timesteps} is less than one rollout ({args.num_envs * args.num_steps})")
-    positive = ("learning_rate", "max_grad_norm", "clip_coef")
-    non_negative = ("ent_coef", "vf_coef")
-    for name in positive + non_negative:
-        value, bound = getattr(args, name), "> 0" if name in positive else ">= 0"
-        if not (math.isfinite(value) and (value > 0 if name in positive else value >= 0)):
-            fail(f"--{name.replace('_', '-')} must be a finite number {bound}, got {value}")
-    if not math.isfinite(args.log_std_init) or not (args.target_kl is None or 0 < args.target_kl < math.inf):
-        fail(f"--log-std-init and --target-kl must be finite, --target-kl > 0, got {args.log_std_init} and "
-             f"{args.target_kl}")
-    if args.checkpoint_every < 0:
-        fail(f"--checkpoint-every must be >= 0, got {args.checkpoint_every}")
-    if not (0 <= args.gamma <= 1 and 0 <= args.gae_lambda <= 1):
-        fail("--gamma and --gae-lambda must be in [0, 1]")
-
-
-def check_env(env_id):
-    """Fail with one line on an unknown env id or spaces TRIDENT cannot handle."""
-    try:
-        with warnings.catch_warnings():  # a deprecation warning would make the one line two
-            warnings.simplefilter("ignore")
-            env = gym.make(env_id)
-    except Exception as e:  # gymnasium raises several error types for a bad id
-        fail(f"--env-id {env_id!r} cannot be made: {e}")
-    obs_space, act_space = env.observation_space, env.action_space
-    env.close()
-    if not isinstance(act_space, gym.spaces.Box):
-        fail(f"--env-id {env_id}: action space {act_space} is not a Box (TRIDENT is for continuous control)")
-    if not isinstance(obs_space, gym.spaces.Box) or len(obs_space.shape) != 1:
-        fail(f"--env-id {env_id}: observation space {obs_space} is not a flat Box")
-
-
-def check_render(env_id):
-    """--capture-video: one line, not a traceback, where MuJoCo cannot render here (headless: MUJOCO_GL=egl)."""
-    try:
-        with warnings.catch_warnings():  # GLFW's warning would make the one line two
-            warnings.simplefilter("ignore")
-            env = gym.make(env_id, render_mode="rgb_array")
-            env.reset(seed=0)
-            env.render()
-            env.close()
-    except Exception as e:
-        print(f"{os.path.basename(sys.argv[0] or ALGO)}: error: --capture-video: {env_id} cannot render here "
-              f"({type(e).__name__}); for headless rendering set MUJOCO_GL=egl", file=sys.stderr, flush=True)
-        os._exit(2)  # not sys.exit: a half-made GL context's finalizers would print tracebacks on the way out
 
 
 def make_env(env_id, video_dir=None):
@@ -325,15 +234,16 @@ def fgsm_attack(agent, obs_raw, lstm_state, episode_start, eps, attack_mask, att
 
 @torch.no_grad()
 def rollout_step(agent, obs_raw, lstm_state, episode_start, attack_mask, eps, attack_space):
-    """Alg. 1 l.5-10 for every env at once. Returns what the rollout stores: the normalized observation the
-    agent saw, the normalized clean one, Phi_t, the new state, a_t and y_t (this ablation keeps neither)."""
+    """Alg. 1 l.5-10 for every env at once. Returns what the rollout stores, in this order: seen_norm (B, obs_dim),
+    the normalized observation the agent saw; clean_norm, the normalized clean one; Phi_t (B, d_h); the new LSTM
+    state; a_t (B, act_dim); y_t (B,), attacked or not (this ablation keeps neither clean_norm nor y_t)."""
     agent.update_obs_rms(obs_raw)  # statistics of clean observations only
     obs_seen = fgsm_attack(agent, obs_raw, lstm_state, episode_start, eps, attack_mask, attack_space)  # l.6-9
-    obs_norm, clean_norm = agent.normalize(obs_seen), agent.normalize(obs_raw)
-    attacked = (obs_norm != clean_norm).any(1)  # y_t = 1 where the agent saw a perturbation, not where one was tried
-    features, lstm_state = agent.step_lstm(obs_norm, lstm_state, episode_start)  # l.10
+    seen_norm, clean_norm = agent.normalize(obs_seen), agent.normalize(obs_raw)
+    attacked = (seen_norm != clean_norm).any(1)  # y_t = 1 where the agent saw a perturbation, not where one was tried
+    features, lstm_state = agent.step_lstm(seen_norm, lstm_state, episode_start)  # l.10
     action = agent.action_dist(features).sample()  # a_t ~ pi_theta_old(Phi_t)
-    return obs_norm, clean_norm, features, lstm_state, action, attacked
+    return seen_norm, clean_norm, features, lstm_state, action, attacked
 
 
 def compute_gae(rewards, values, starts, next_value, next_start, gamma, gae_lambda):
@@ -369,109 +279,21 @@ def evaluate_sequences(agent, unroll, obs_norm, starts, actions, init_state):
     return features, dist.log_prob(actions).sum(-1), dist.entropy().sum(-1), agent.get_value(features)
 
 
-def save_checkpoint(path, agent, args, global_step, iteration, resume=None):
-    """Atomic: write a temp file then rename, so a crash leaves the last good checkpoint. resume: what --resume
-    needs besides the agent (optimizer, reward normalizer, random states)."""
-    import mujoco
-
-    checkpoint = {
-        "algo": ALGO,
-        "args": asdict(args),
-        "state_dict": {k: v.cpu() for k, v in agent.state_dict().items()},
-        "obs_rms": {"mean": agent.obs_mean.cpu(), "var": agent.obs_var.cpu(), "count": agent.obs_count.cpu()},
-        "env_id": args.env_id,
-        "obs_dim": agent.obs_dim,
-        "act_dim": agent.act_dim,
-        "hidden": agent.hidden,
-        "clip_obs": agent.clip_obs,
-        "versions": {"torch": str(torch.__version__), "gymnasium": str(gym.__version__),
-                     "mujoco": str(mujoco.__version__), "numpy": str(np.__version__), "python": sys.version.split()[0]},
-        "global_step": global_step,
-        "iteration": iteration,
-        "resume": resume,
-    }
-    tmp = f"{path}.tmp"
-    torch.save(checkpoint, tmp)
-    os.replace(tmp, path)
-
-
-def resume_state(optimizer, envs, attack_rng):
-    """What --resume restores besides the agent, as tensors and plain values (weights_only=True reads them)."""
-    reward_rms = envs.env.return_rms  # ClipReward(NormalizeReward(...)): the reward scaling's running variance
-    numpy_state = np.random.get_state()
-    return {"optimizer": optimizer.state_dict(),
-            "reward_rms": {key: float(getattr(reward_rms, key)) for key in ("mean", "var", "count")},
-            "torch_rng": torch.get_rng_state(), "python_rng": list(random.getstate()[1]),
-            "numpy_rng": {"keys": torch.from_numpy(numpy_state[1].astype(np.int64)), "pos": int(numpy_state[2])},
-            "attack_rng": attack_rng.bit_generator.state}
-
-
-def restore_state(state, optimizer, envs, attack_rng):
-    optimizer.load_state_dict(state["optimizer"])
-    reward_rms = envs.env.return_rms
-    reward_rms.mean, reward_rms.var, reward_rms.count = (state["reward_rms"][k] for k in ("mean", "var", "count"))
-    torch.set_rng_state(state["torch_rng"])
-    random.setstate((3, tuple(state["python_rng"]), None))
-    np.random.set_state(("MT19937", state["numpy_rng"]["keys"].numpy().astype(np.uint32), state["numpy_rng"]["pos"]))
-    attack_rng.bit_generator.state = state["attack_rng"]
-
-
-def load_resume(path):
-    """The checkpoint --resume names, or one line and exit 2 if it cannot be resumed."""
-    try:
-        checkpoint = torch.load(path, map_location="cpu", weights_only=True)
-    except Exception as e:  # missing, truncated, corrupt, foreign
-        fail(f"--resume {path}: not a readable checkpoint ({type(e).__name__})")
-    if not isinstance(checkpoint, dict) or checkpoint.get("algo") != ALGO or not checkpoint.get("resume"):
-        fail(f"--resume {path}: not a resumable {ALGO} checkpoint")
-    if not isinstance(checkpoint.get("args"), dict) or not set(checkpoint["args"]) <= set(Args.__dataclass_fields__):
-        fail(f"--resume {path}: its args are not this script's flags")
-    return checkpoint
-
-
 def load_agent(path):
     """Rebuild an Agent from a checkpoint (data only: weights_only=True). Returns (agent, checkpoint)."""
-    checkpoint = torch.load(path, map_location="cpu", weights_only=True)
-    if not isinstance(checkpoint, dict) or checkpoint.get("algo") != ALGO:
-        raise ValueError(f"{path} is not a {ALGO} checkpoint")
-    clip_obs = checkpoint.get("clip_obs", 10.0)  # checkpoints from before clip_obs was saved used 10
-    log_std_init = checkpoint["args"]["log_std_init"]
-    agent = Agent(checkpoint["obs_dim"], checkpoint["act_dim"], checkpoint["hidden"], log_std_init, clip_obs)
-    agent.load_state_dict(checkpoint["state_dict"])
-    return agent.eval(), checkpoint
+    return plumbing.load_agent(path, ALGO, Agent)
 
 
 if __name__ == "__main__":
-    args = parse_args()
-    resumed = load_resume(args.resume) if args.resume else None
-    if resumed:  # the run goes on with its own flags, in its own folder
-        args = Args(**{**resumed["args"], "resume": args.resume})
-    check_args(args)
-    if args.capture_video and "MUJOCO_GL" not in os.environ and not os.environ.get("DISPLAY"):
-        os.environ["MUJOCO_GL"] = "egl"  # headless rendering; MuJoCo reads it when check_env first imports it
-    check_env(args.env_id)
-    if args.capture_video:
-        check_render(args.env_id)
+    args, resumed = plumbing.setup(Args, ALGO)  # flags checked (one line and exit 2 if bad); --resume: its own flags
     args.batch_size = args.num_envs * args.num_steps
     num_sequences = args.batch_size // args.seq_len
     sequences_per_minibatch = num_sequences // args.num_minibatches
     args.minibatch_size = sequences_per_minibatch * args.seq_len
     args.num_iterations = args.total_timesteps // args.batch_size
     run_name = f"{args.env_id}__{args.exp_name}__{args.seed}__{int(time.time())}"
-    run_dir = os.path.dirname(os.path.abspath(args.resume)) if resumed else os.path.join("runs", run_name)
-    os.makedirs(run_dir, exist_ok=True)
-    checkpoint_path = args.resume if resumed else os.path.join(run_dir, "trident.pt")
-    if args.track:  # W&B mirrors the tensorboard events below (sync_tensorboard), as in CleanRL
-        import wandb
-
-        wandb.init(project=args.wandb_project_name, entity=args.wandb_entity, sync_tensorboard=True,
-                   config=vars(args), name=os.path.basename(run_dir), dir=run_dir, save_code=True)
-    from torch.utils.tensorboard import SummaryWriter
-
-    purge_step = resumed["global_step"] + 1 if resumed else None  # drop the events logged after the checkpoint
-    writer = SummaryWriter(run_dir, purge_step=purge_step)
-    table = "\n".join(f"|{key}|{value}|" for key, value in vars(args).items())
-    writer.add_text("hyperparameters", f"|param|value|\n|-|-|\n{table}")
+    run_dir, checkpoint_path = plumbing.start_run(args, run_name, resumed, "trident.pt")  # W&B too with --track
+    writer = plumbing.tensorboard(run_dir, args, resumed)
 
     # TRY NOT TO MODIFY: seeding
     random.seed(args.seed)
@@ -493,24 +315,17 @@ if __name__ == "__main__":
     optimizer = torch.optim.Adam(agent.parameters(), lr=args.learning_rate, eps=1e-5, fused=True)  # one kernel per step
     global_step, start_iteration = 0, 1
     if resumed:  # the agent, optimizer, normalizers and random states where the checkpoint left them
-        try:
-            agent.load_state_dict(resumed["state_dict"])
-            restore_state(resumed["resume"], optimizer, envs, attack_rng)
-            global_step, start_iteration = resumed["global_step"], resumed["iteration"] + 1
-        except (KeyError, ValueError, TypeError, RuntimeError) as e:
-            fail(f"--resume {args.resume}: does not fit this agent ({type(e).__name__})")
-    # The rollout step and the unroll the loop runs: the functions above, or accel/'s faster ones where they
-    # give the same numbers on this agent (accel checks that now, and prints one line where it steps aside).
-    step_fn, unroll_fn = rollout_step, Agent.unroll
-    if args.accel == "auto" and accel is None:
-        print("accelerator absent (no accel/ beside the script): running the readable PyTorch path", file=sys.stderr)
-    elif args.accel == "auto":
-        step_fn, unroll_fn = accel.attach(agent, rollout_step, Agent.unroll, args.num_envs, args.eps, args.attack_space)
+        global_step, start_iteration = plumbing.restore_training(args.resume, resumed, agent, optimizer, envs,
+                                                                 attack_rng)
+    # The rollout step and the unroll the loop runs: the functions above, or accel/'s faster ones where they give
+    # the same numbers on this agent (checked now; one line where accel steps aside). --accel off: always these.
+    step_fn, unroll_fn = plumbing.accelerate(args, agent, Agent.unroll, rollout_step)
 
-    # ALGO Logic: storage setup. Convention: starts[t] = 1 when obs[t] is the first observation of an
+    # ALGO Logic: storage setup. Convention: starts[t] = 1 when seen_norm[t] is the first observation of an
     # episode (the previous one ended at t - 1, by termination or by truncation). A truncated episode is
     # not terminal: its step reward gets gamma * V(final_obs) added, so GAE may then cut at the boundary.
-    obs = torch.zeros((args.num_steps, args.num_envs, obs_dim), device=device)  # normalized, as seen (l.12)
+    # normalized (CleanRL stores them raw): what the agent saw (l.12)
+    seen_norm = torch.zeros((args.num_steps, args.num_envs, obs_dim), device=device)
     actions = torch.zeros((args.num_steps, args.num_envs, act_dim), device=device)
     rewards = torch.zeros((args.num_steps, args.num_envs), device=device)
     starts = torch.zeros((args.num_steps, args.num_envs), device=device)
@@ -546,7 +361,7 @@ if __name__ == "__main__":
                 chunk_h[step // args.seq_len], chunk_c[step // args.seq_len] = lstm_state[0][0], lstm_state[1][0]
             attack_mask = torch.from_numpy(attack_rng.random(args.num_envs) < args.p_attack).to(device)  # l.6
             # l.7-10: FGSM on -V where attacked, the LSTM step on what the agent sees, a_t; into the storage (l.12)
-            obs[step], _, rollout_features[step], lstm_state, actions[step], _ = \
+            seen_norm[step], _, rollout_features[step], lstm_state, actions[step], _ = \
                 step_fn(agent, next_obs, lstm_state, next_start, attack_mask, args.eps, args.attack_space)
             starts[step] = next_start
 
@@ -580,7 +395,7 @@ if __name__ == "__main__":
                                               args.gae_lambda)
 
         # ---- the batch as whole TBPTT sequences (seq_len, num_sequences, ...) ----
-        b_obs, b_actions = to_sequences(obs), to_sequences(actions)
+        b_seen_norm, b_actions = to_sequences(seen_norm), to_sequences(actions)
         b_starts, b_logprobs = to_sequences(starts), to_sequences(logprobs)
         b_values, b_advantages, b_returns = to_sequences(values), to_sequences(advantages), to_sequences(returns)
         if args.tbptt_init == "stored":  # (num_chunks, num_envs, d_h) -> (1, num_sequences, d_h), same order
@@ -598,7 +413,7 @@ if __name__ == "__main__":
                 mb = seq_inds[start : start + sequences_per_minibatch]  # whole sequences (l.18)
                 mb_init = (b_init[0][:, mb], b_init[1][:, mb])
                 features, newlogprob, entropy, newvalue = evaluate_sequences(
-                    agent, unroll_fn, b_obs[:, mb], b_starts[:, mb], b_actions[:, mb], mb_init)  # l.19
+                    agent, unroll_fn, b_seen_norm[:, mb], b_starts[:, mb], b_actions[:, mb], mb_init)  # l.19
                 # cap: a ratio above e^20 (an action the old policy all but excluded) carries no gradient, not NaN
                 logratio = (newlogprob - b_logprobs[:, mb]).clamp(max=20.0)
                 ratio = logratio.exp()
@@ -630,10 +445,7 @@ if __name__ == "__main__":
                     v_loss = 0.5 * ((newvalue - b_returns[:, mb]) ** 2).mean()
 
                 loss = pg_loss - args.ent_coef * entropy_loss + v_loss * args.vf_coef  # l.26 without L_detect
-                if not torch.isfinite(loss):
-                    print(f"error: non-finite loss at iteration {iteration} (policy {pg_loss.item()}, "
-                          f"value {v_loss.item()}); stopping, the last good checkpoint is kept", file=sys.stderr)
-                    sys.exit(1)
+                plumbing.stop_if_not_finite(loss, iteration, policy=pg_loss, value=v_loss)
 
                 optimizer.zero_grad()  # l.27
                 loss.backward()
@@ -651,29 +463,22 @@ if __name__ == "__main__":
         recent_return = np.mean(episodic_returns[-10:]) if episodic_returns else float("nan")
 
         # TRY NOT TO MODIFY: record rewards for plotting purposes
-        writer.add_scalar("charts/learning_rate", optimizer.param_groups[0]["lr"], global_step)
-        writer.add_scalar("losses/value_loss", v_loss.item(), global_step)
-        writer.add_scalar("losses/policy_loss", pg_loss.item(), global_step)
-        writer.add_scalar("losses/entropy", entropy_loss.item(), global_step)
-        writer.add_scalar("losses/old_approx_kl", old_approx_kl.item(), global_step)
-        writer.add_scalar("losses/approx_kl", approx_kl.item(), global_step)
-        writer.add_scalar("losses/first_minibatch_ratio_error", first_ratio_error, global_step)
-        writer.add_scalar("losses/clipfrac", np.mean(clipfracs), global_step)
-        writer.add_scalar("losses/explained_variance", explained_var, global_step)
-        writer.add_scalar("charts/SPS", sps, global_step)
+        scalars = {"charts/learning_rate": optimizer.param_groups[0]["lr"], "charts/SPS": sps,
+                   "losses/value_loss": v_loss.item(), "losses/policy_loss": pg_loss.item(),
+                   "losses/entropy": entropy_loss.item(), "losses/old_approx_kl": old_approx_kl.item(),
+                   "losses/approx_kl": approx_kl.item(), "losses/first_minibatch_ratio_error": first_ratio_error,
+                   "losses/clipfrac": np.mean(clipfracs), "losses/explained_variance": explained_var}
+        for name, value in scalars.items():
+            writer.add_scalar(name, value, global_step)
         print(f"iter {iteration}/{args.num_iterations} step {global_step} return {recent_return:.1f} SPS {sps}",
               flush=True)
 
-        if args.save_model and args.checkpoint_every and iteration % args.checkpoint_every == 0:
-            save_checkpoint(checkpoint_path, agent, args, global_step, iteration,
-                            resume_state(optimizer, envs, attack_rng))
+        if args.save_model and (iteration == args.num_iterations or  # the last, and every --checkpoint-every
+                                args.checkpoint_every and iteration % args.checkpoint_every == 0):
+            plumbing.save_checkpoint(checkpoint_path, ALGO, agent, args, global_step, iteration,
+                                     plumbing.resume_state(optimizer, envs, attack_rng))  # atomic
 
     if args.save_model:
-        save_checkpoint(checkpoint_path, agent, args, global_step, args.num_iterations,
-                        resume_state(optimizer, envs, attack_rng))
         print(f"model saved to {checkpoint_path}")
     print(f"seconds: rollout {rollout_seconds:.2f} update {update_seconds:.2f} total {time.time() - start_time:.2f}")
-    envs.close()
-    writer.close()
-    if args.track:
-        wandb.finish()
+    plumbing.finish_run(args, envs, writer)

@@ -2,14 +2,9 @@
 # hyperparameters and VecNormalize, trained clean (no attack). eval.py attacks it with the same FGSM as TRIDENT,
 # through its normalization and its own value network, via load_agent below.
 # Hyperparameters: rl-baselines3-zoo hyperparams/ppo.yml, HalfCheetah-v4 entry (../shared/reference/anchors.md).
-import contextlib
-import io
 import math
 import os
-import random
-import sys
 import time
-import warnings
 from dataclasses import asdict, dataclass
 from typing import Optional
 
@@ -17,7 +12,8 @@ import gymnasium as gym
 import numpy as np
 import torch
 import torch.nn as nn
-import tyro
+
+import plumbing
 
 ALGO = "sb3_baseline"
 # rl-baselines3-zoo, ppo.yml, HalfCheetah-v4: normalize true, n_envs 1, 1e6 steps
@@ -58,58 +54,10 @@ class Args:
     own state is not saved, so a resumed run starts a new episode); other flags are ignored"""
 
 
-def fail(message):
-    """Bad input: one line naming the problem, exit status 2, no traceback."""
-    print(f"{os.path.basename(sys.argv[0] or ALGO)}: error: {message}", file=sys.stderr)
-    sys.exit(2)
-
-
-def parse_args():
-    """tyro.cli(Args), with a parse error (a wrong type, an unknown flag) cut from tyro's box to its first line."""
-    box = io.StringIO()
-    try:
-        with contextlib.redirect_stderr(box):
-            return tyro.cli(Args)
-    except SystemExit as e:
-        lines = [line.strip(" │╭╮╰╯─|") for line in box.getvalue().splitlines()]  # rich or ASCII box
-        if e.code and any(lines[1:]):
-            fail(next(line for line in lines[1:] if any(c.isalnum() for c in line)))
-        sys.stderr.write(box.getvalue())
-        raise
-
-
 def check_args(args):
+    plumbing.check_args(args)  # --threads, --checkpoint-every
     if args.total_timesteps < ZOO["n_steps"]:
-        fail(f"--total-timesteps {args.total_timesteps} is less than one rollout ({ZOO['n_steps']})")
-    if args.threads < 1 or args.checkpoint_every < 0:
-        fail(f"--threads must be >= 1 and --checkpoint-every >= 0, got {args.threads} and {args.checkpoint_every}")
-    try:
-        with warnings.catch_warnings():  # a deprecation warning would make the one line two
-            warnings.simplefilter("ignore")
-            env = gym.make(args.env_id)
-    except Exception as e:  # gymnasium raises several error types for a bad id
-        fail(f"--env-id {args.env_id!r} cannot be made: {e}")
-    obs_space, act_space = env.observation_space, env.action_space
-    env.close()
-    if not isinstance(act_space, gym.spaces.Box):
-        fail(f"--env-id {args.env_id}: action space {act_space} is not a Box (the baseline is for continuous control)")
-    if not isinstance(obs_space, gym.spaces.Box) or len(obs_space.shape) != 1:
-        fail(f"--env-id {args.env_id}: observation space {obs_space} is not a flat Box")
-
-
-def check_render(env_id):
-    """--capture-video: one line, not a traceback, where MuJoCo cannot render here (headless: MUJOCO_GL=egl)."""
-    try:
-        with warnings.catch_warnings():  # GLFW's warning would make the one line two
-            warnings.simplefilter("ignore")
-            env = gym.make(env_id, render_mode="rgb_array")
-            env.reset(seed=0)
-            env.render()
-            env.close()
-    except Exception as e:
-        print(f"{os.path.basename(sys.argv[0] or ALGO)}: error: --capture-video: {env_id} cannot render here "
-              f"({type(e).__name__}); for headless rendering set MUJOCO_GL=egl", file=sys.stderr, flush=True)
-        os._exit(2)  # not sys.exit: a half-made GL context's finalizers would print tracebacks on the way out
+        plumbing.fail(f"--total-timesteps {args.total_timesteps} is less than one rollout ({ZOO['n_steps']})")
 
 
 class Agent(nn.Module):
@@ -143,10 +91,9 @@ class Agent(nn.Module):
 def save_checkpoint(path, model, vec_normalize, args, global_step):
     """Atomic (temp file, then rename). Tensors and plain values only: torch.load(..., weights_only=True) reads it.
     Holds what --resume needs: the optimizer, both normalizers and the random states."""
-    import mujoco
     import stable_baselines3
 
-    checkpoint = {
+    plumbing.atomic_save({
         "algo": ALGO,
         "args": asdict(args),
         "env_id": args.env_id,
@@ -160,32 +107,12 @@ def save_checkpoint(path, model, vec_normalize, args, global_step):
         "epsilon": float(vec_normalize.epsilon),
         "obs_dim": int(vec_normalize.observation_space.shape[0]),
         "act_dim": int(vec_normalize.action_space.shape[0]),
-        "versions": {"torch": str(torch.__version__), "gymnasium": str(gym.__version__),
-                     "mujoco": str(mujoco.__version__), "stable_baselines3": str(stable_baselines3.__version__),
-                     "numpy": str(np.__version__)},
+        "versions": plumbing.versions(stable_baselines3=str(stable_baselines3.__version__)),
         "global_step": int(global_step),
         "resume": {"optimizer": model.policy.optimizer.state_dict(),
                    "ret_rms": {k: float(getattr(vec_normalize.ret_rms, k)) for k in ("mean", "var", "count")},
-                   "torch_rng": torch.get_rng_state(), "python_rng": list(random.getstate()[1]),
-                   "numpy_rng": {"keys": torch.from_numpy(np.random.get_state()[1].astype(np.int64)),
-                                 "pos": int(np.random.get_state()[2])}},
-    }
-    tmp = f"{path}.tmp"
-    torch.save(checkpoint, tmp)
-    os.replace(tmp, path)
-
-
-def load_resume(path):
-    """The checkpoint --resume names, or one line and exit 2 if it cannot be resumed."""
-    try:
-        checkpoint = torch.load(path, map_location="cpu", weights_only=True)
-    except Exception as e:  # missing, truncated, corrupt, foreign
-        fail(f"--resume {path}: not a readable checkpoint ({type(e).__name__})")
-    if not isinstance(checkpoint, dict) or checkpoint.get("algo") != ALGO or not checkpoint.get("resume"):
-        fail(f"--resume {path}: not a resumable {ALGO} checkpoint")
-    if not isinstance(checkpoint.get("args"), dict) or not set(checkpoint["args"]) <= set(Args.__dataclass_fields__):
-        fail(f"--resume {path}: its args are not this script's flags")
-    return checkpoint
+                   **plumbing.rng_state()},
+    }, path)
 
 
 def restore(checkpoint, model, vec_normalize):
@@ -199,18 +126,14 @@ def restore(checkpoint, model, vec_normalize):
     for key in ("mean", "var", "count"):
         setattr(vec_normalize.ret_rms, key, state["ret_rms"][key])
     model.num_timesteps = checkpoint["global_step"]
-    torch.set_rng_state(state["torch_rng"])
-    random.setstate((3, tuple(state["python_rng"]), None))
-    np.random.set_state(("MT19937", state["numpy_rng"]["keys"].numpy().astype(np.uint32), state["numpy_rng"]["pos"]))
+    plumbing.restore_rng(state)
 
 
 def load_agent(path):
     """Rebuild SB3's policy from a checkpoint (data only: weights_only=True). Returns (agent, checkpoint)."""
     from stable_baselines3.common.policies import ActorCriticPolicy
 
-    checkpoint = torch.load(path, map_location="cpu", weights_only=True)
-    if not isinstance(checkpoint, dict) or checkpoint.get("algo") != ALGO:
-        raise ValueError(f"{path} is not a {ALGO} checkpoint")
+    checkpoint = plumbing.load_checkpoint(path, ALGO)
     env = gym.make(checkpoint["env_id"])
     policy_kwargs = {k: v for k, v in checkpoint["policy_kwargs"].items() if k != "activation_fn"}
     policy = ActorCriticPolicy(env.observation_space, env.action_space, lambda _: 0.0, activation_fn=nn.ReLU,
@@ -223,15 +146,7 @@ def load_agent(path):
 
 
 if __name__ == "__main__":
-    args = parse_args()
-    resumed = load_resume(args.resume) if args.resume else None
-    if resumed:  # the run goes on with its own flags, in its own folder
-        args = Args(**{**resumed["args"], "resume": args.resume})
-    if args.capture_video and "MUJOCO_GL" not in os.environ and not os.environ.get("DISPLAY"):
-        os.environ["MUJOCO_GL"] = "egl"  # headless rendering; MuJoCo reads it when check_args first imports it
-    check_args(args)
-    if args.capture_video:
-        check_render(args.env_id)
+    args, resumed = plumbing.setup(Args, ALGO, check=check_args)  # one line and exit 2 if bad; --resume: its flags
     from stable_baselines3 import PPO
     from stable_baselines3.common.callbacks import BaseCallback
     from stable_baselines3.common.env_util import make_vec_env
@@ -239,9 +154,7 @@ if __name__ == "__main__":
     from stable_baselines3.common.vec_env import VecNormalize
 
     run_name = f"{args.env_id}__{args.exp_name}__{args.seed}__{int(time.time())}"
-    run_dir = os.path.dirname(os.path.abspath(args.resume)) if resumed else os.path.join(args.output_dir, run_name)
-    os.makedirs(run_dir, exist_ok=True)
-    checkpoint_path = args.resume if resumed else os.path.join(run_dir, f"{ALGO}.pt")
+    run_dir, checkpoint_path = plumbing.start_run(args, run_name, resumed, f"{ALGO}.pt", args.output_dir)  # W&B too
     torch.set_num_threads(args.threads)
 
     # env setup: one env, VecNormalize on observations and rewards (the Zoo's normalize: true, its gamma)
@@ -255,15 +168,10 @@ if __name__ == "__main__":
         try:
             restore(resumed, model, envs)
         except (KeyError, ValueError, TypeError, RuntimeError) as e:
-            fail(f"--resume {args.resume}: does not fit this model ({type(e).__name__})")
+            plumbing.fail(f"--resume {args.resume}: does not fit this model ({type(e).__name__})")
         from torch.utils.tensorboard import SummaryWriter
 
         SummaryWriter(run_dir, purge_step=model.num_timesteps + 1).close()  # drop events logged after the checkpoint
-    if args.track:  # W&B mirrors SB3's tensorboard events (sync_tensorboard), as in CleanRL
-        import wandb
-
-        wandb.init(project=args.wandb_project_name, entity=args.wandb_entity, sync_tensorboard=True,
-                   config=vars(args), name=os.path.basename(run_dir), dir=run_dir, save_code=True)
     model.set_logger(configure(run_dir, ["tensorboard"]))  # runs/<run_name>/events.out.tfevents.*
 
     class SaveEvery(BaseCallback):
@@ -286,6 +194,4 @@ if __name__ == "__main__":
     sps = int((model.num_timesteps - start_step) / seconds)
     print(f"step {model.num_timesteps} return {recent:.1f} SPS {sps} seconds {seconds:.2f}")
     print(f"model saved to {checkpoint_path}")
-    envs.close()
-    if args.track:
-        wandb.finish()
+    plumbing.finish_run(args, envs)

@@ -59,15 +59,13 @@ def tiny_checkpoints(tiny_runs):
 
 
 def parse_and_check(module, argv, capsys, monkeypatch):
-    """The start of the script's __main__: parse, resume, check the flags and the env. Returns (exit code, stderr)."""
+    """The start of the script's __main__ (plumbing.setup with its Args: parse, resume, check the flags and the env).
+    Returns (exit code, stderr)."""
+    import plumbing
+
     monkeypatch.setattr(sys, "argv", [f"{module.__name__}.py", *argv])
     try:
-        args = module.parse_args()
-        if args.resume:
-            module.load_resume(args.resume)
-        module.check_args(args)
-        if hasattr(module, "check_env"):
-            module.check_env(args.env_id)
+        plumbing.setup(module.Args, module.ALGO, check=getattr(module, "check_args", plumbing.check_args))
     except SystemExit as e:
         return e.code, capsys.readouterr().err
     return 0, capsys.readouterr().err

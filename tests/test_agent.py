@@ -4,7 +4,8 @@ import numpy as np
 import pytest
 import torch
 
-from trident_ppo_lstm import Agent, Args, evaluate_sequences, focal_loss, load_agent, save_checkpoint
+from plumbing import save_checkpoint
+from trident_ppo_lstm import ALGO, Agent, Args, evaluate_sequences, focal_loss, load_agent
 
 OBS_DIM, ACT_DIM, HIDDEN, T, B = 17, 6, 32, 16, 6
 
@@ -107,7 +108,7 @@ def test_checkpoint_round_trip_gives_the_same_actions(tmp_path):
     agent = Agent(OBS_DIM, ACT_DIM, HIDDEN)
     agent.update_obs_rms(torch.randn(100, OBS_DIM) * 2 + 3)
     path = tmp_path / "trident.pt"
-    save_checkpoint(str(path), agent, Args(hidden=HIDDEN), global_step=123, iteration=4)
+    save_checkpoint(str(path), ALGO, agent, Args(hidden=HIDDEN), global_step=123, iteration=4)
     assert not (tmp_path / "trident.pt.tmp").exists()
     raw = torch.load(path, weights_only=True)  # plain data, no code
     assert raw["algo"] == "trident_ppo_lstm" and raw["global_step"] == 123 and raw["env_id"] == "HalfCheetah-v5"
@@ -162,7 +163,7 @@ def test_running_normalization_tracks_the_mean_and_variance_of_every_observation
 
 def test_checkpoint_keeps_the_normalization_clip(tmp_path):
     agent = Agent(OBS_DIM, ACT_DIM, HIDDEN, clip_obs=5.0)
-    save_checkpoint(str(tmp_path / "a.pt"), agent, Args(hidden=HIDDEN), global_step=1, iteration=1)
+    save_checkpoint(str(tmp_path / "a.pt"), ALGO, agent, Args(hidden=HIDDEN), global_step=1, iteration=1)
     rebuilt, checkpoint = load_agent(str(tmp_path / "a.pt"))
     assert checkpoint["clip_obs"] == 5.0 and rebuilt.clip_obs == 5.0
     far = torch.full((1, OBS_DIM), 1e3)

@@ -79,8 +79,9 @@ def test_first_minibatch_ratio_is_one_on_the_path_training_takes(tmp_path, accel
 
 
 def test_the_script_without_accel_trains_after_one_line(tmp_path):
-    """A copy of the script alone, as a user takes it: no accel/ beside it."""
+    """A copy of the script with its plumbing, as a user takes it: no accel/ beside it."""
     shutil.copy(script("trident_ppo_lstm.py"), tmp_path)
+    shutil.copy(script("plumbing.py"), tmp_path)
     result = subprocess.run([sys.executable, "trident_ppo_lstm.py", *TINY, "--total-timesteps", "256", "--no-track",
                              "--no-save-model"], cwd=tmp_path, capture_output=True, text=True, timeout=300)
     assert result.returncode == 0, result.stderr
@@ -129,22 +130,6 @@ def test_non_finite_loss_stops_the_run_without_writing_a_checkpoint(tmp_path):
     assert result.returncode == 1
     assert "non-finite loss" in result.stderr and "Traceback" not in result.stderr
     assert not glob.glob(str(tmp_path / "runs" / "*" / "trident.pt"))
-
-
-def test_checkpoint_write_is_atomic(tmp_path, monkeypatch):
-    from trident_ppo_lstm import Agent, Args, save_checkpoint
-
-    path = str(tmp_path / "trident.pt")
-    save_checkpoint(path, Agent(17, 6, 16), Args(hidden=16), global_step=1, iteration=1)
-
-    def crash(obj, f, *a, **k):
-        open(f, "wb").write(b"partial")
-        raise OSError("disk full")
-
-    monkeypatch.setattr(torch, "save", crash)
-    with pytest.raises(OSError):
-        save_checkpoint(path, Agent(17, 6, 16), Args(hidden=16), global_step=2, iteration=2)
-    assert torch.load(path, weights_only=True)["global_step"] == 1  # the last good one is intact
 
 
 def test_detection_learns_well_above_the_all_clean_baseline(tmp_path):

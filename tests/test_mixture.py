@@ -157,7 +157,7 @@ def test_the_mixture_trains_on_other_draws_than_the_paper(tmp_path):
     (["--eps-range", "-0.1", "0.1"], "--eps-range must be two finite numbers 0 <= low <= high"),
     (["--eps-range", "0.1", "inf"], "--eps-range must be two finite numbers 0 <= low <= high"),
     (["--noise-prob", "1.5"], "--noise-prob must be in [0, 1]"),
-    (["--noise-std", "nan"], "--noise-std a finite number >= 0"),
+    (["--noise-std", "nan"], "--noise-std must be a finite number >= 0"),
     (["--attack-steps", "0"], "--attack-steps must be >= 1"),
     (["--attacks", "fgsm", "cw"], "--attacks"),
     (["--kappa", "-1"], "--kappa must be a finite number >= 0"),

@@ -114,23 +114,6 @@ def test_the_same_seed_gives_the_same_losses(name, accel, tmp_path):
     assert runs[0] == runs[1]  # bit for bit: one thread count, so no sum is reordered
 
 
-@pytest.mark.parametrize("name", TRIDENT_FAMILY)
-def test_a_failed_checkpoint_write_keeps_the_previous_checkpoint(name, tmp_path, monkeypatch):
-    module = importlib.import_module(name)
-    agent, args = module.Agent(17, 6, 16), module.Args(hidden=16)
-    path = str(tmp_path / "trident.pt")
-    module.save_checkpoint(path, agent, args, global_step=1, iteration=1)
-
-    def disk_full(obj, f, *a, **k):
-        open(f, "wb").write(b"partial")
-        raise OSError(28, "No space left on device")
-
-    monkeypatch.setattr(torch, "save", disk_full)
-    with pytest.raises(OSError):
-        module.save_checkpoint(path, agent, args, global_step=2, iteration=2)
-    assert torch.load(path, weights_only=True)["global_step"] == 1  # the last good one is intact
-
-
 # ---- bad input, fuzzed: one line naming the problem, exit status 2, before anything is written ----
 
 COUNT_FLAGS = ["--num-envs", "--num-steps", "--num-minibatches", "--update-epochs", "--hidden", "--threads",

@@ -121,18 +121,26 @@ def test_bad_flags_are_refused_in_one_line(name, flags, message, tmp_path, capsy
     assert not (tmp_path / "runs").exists()
 
 
-def test_the_copies_keep_the_main_scripts_checkpoint_and_resume_code():
+def test_the_copies_share_the_plumbing_and_keep_the_main_scripts_gae_and_bootstrap():
     """The kill-and-resume tests run on the main script and SB3: that covers the copies as long as their checkpoint
-    and resume functions are the main script's, byte for byte."""
+    and resume code is plumbing.py's (none defines its own) and their GAE and bootstrap are the main script's, byte
+    for byte."""
     import inspect
 
+    import plumbing
+
     main = importlib.import_module("trident_ppo_lstm")
-    for name in TRIDENT_FAMILY[1:] + ["trident_mixture"]:
+    shared = ("fail", "parse_args", "check_env", "check_render", "save_checkpoint", "resume_state", "restore_state",
+              "load_resume")
+    for name in SCRIPTS:
         module = importlib.import_module(name)
-        for function in ("save_checkpoint", "resume_state", "restore_state", "load_resume", "compute_gae",
-                         "truncation_bootstrap"):
-            own = inspect.getsource(getattr(module, function))
-            assert own == inspect.getsource(getattr(main, function)), (name, function)
+        own = [f for f in shared if hasattr(module, f)]
+        if name == "sb3_baseline":  # an SB3 model's checkpoint is its own; its writing and resuming are plumbing's
+            assert module.plumbing is plumbing and own == ["save_checkpoint"], own
+            continue
+        assert module.plumbing is plumbing and not own, (name, own)
+        for function in ("compute_gae", "truncation_bootstrap"):
+            assert inspect.getsource(getattr(module, function)) == inspect.getsource(getattr(main, function))
 
 
 @pytest.mark.parametrize("name", TRIDENT_FAMILY + ["trident_mixture"])
