@@ -45,7 +45,9 @@ import plumbing
 # algo recorded in a checkpoint -> the script that defines its Agent and load_agent
 SCRIPTS = {name: name for name in ("trident_ppo_lstm", "ff_ablation", "nodetect_ablation", "sb3_baseline",
                                     "trident_mixture")}
-ATTACKS = ("fgsm", "pgd", "critic", "mad", "random", "gaussian", "adaptive", "adaptive-mad", "none")
+ATTACKS = ("fgsm", "pgd", "critic", "mad", "random", "gaussian", "adaptive", "adaptive-mad", "adversary", "none")
+ROBUST_RL = dict(eps=[0.15], p_attack=1.0, attack_space="normalized", episodes=50,  # the robust-RL protocol
+                 attack=["none", "random", "critic", "pgd", "mad"])
 ITERATIVE = ("pgd", "critic", "mad", "adaptive", "adaptive-mad")
 
 
@@ -53,10 +55,17 @@ ITERATIVE = ("pgd", "critic", "mad", "adaptive", "adaptive-mad")
 class Args:
     checkpoints: tyro.conf.Positional[List[str]] = field(default_factory=list)
     """checkpoint files"""
-    attack: List[Literal["fgsm", "pgd", "critic", "mad", "random", "gaussian", "adaptive", "adaptive-mad",
+    attack: List[Literal["fgsm", "pgd", "critic", "mad", "random", "gaussian", "adaptive", "adaptive-mad", "adversary",
                          "none"]] = field(default_factory=lambda: ["fgsm", "none"])
     """attacks, one row each (fgsm: the training attack; pgd: Madry's, best iterate; critic: the robust-RL suite's
-    PGD on V; adaptive, adaptive-mad: pgd and mad that also keep the detector quiet; none)"""
+    PGD on V; adaptive, adaptive-mad: pgd and mad that also keep the detector quiet; adversary: one row per
+    --adversary; none)"""
+    adversary: List[str] = field(default_factory=list)
+    """learned attacks (adversary.py's checkpoints: sa-rl, pa-ad, rs), one row each under --attack adversary"""
+    protocol: Optional[Literal["robust-rl"]] = None
+    """robust-rl: the field's protocol, in place of --eps, --p-attack, --attack-space, --episodes and --attack: eps
+    0.15 normalized, every step, 50 episodes, attacks none, random, critic, pgd, mad and each --adversary; reports
+    the worst case over the attacks (and, for a detector, recall at the calibrated threshold per attack)"""
     episodes: int = 200
     """episodes per (checkpoint, attack, eps): the paper's 200"""
     eps: Optional[List[float]] = None
@@ -299,7 +308,7 @@ def iterative_attack(kind, agent, obs_raw, state, start, radius, attacked, gener
 
 def attack_observation(kind, agent, obs_raw, state, start, radius, attacked=None, generators=None, steps=10,
                        step_scale=2.5, restarts=1, noise_std=None, prev_features=None, has_prev=None, threshold=0.0,
-                       kappa=1.0):
+                       kappa=1.0, adversary=None):
     """Alg. 1 l.7-8 (fgsm) and eval's other attacks on a block obs_raw (B, obs_dim), perturbed where attacked (B,)
     bool (default: every lane). generators: one torch.Generator per lane. noise_std is in raw units (per dimension).
     The detector-aware attacks need prev_features (Phi_{t-1}, (B, d_h)), has_prev (B,) (0 at an episode's first
@@ -320,6 +329,9 @@ def attack_observation(kind, agent, obs_raw, state, start, radius, attacked=None
         with torch.enable_grad():
             x = obs_raw.clone().requires_grad_(True)
             delta = radius * _grad(-agent.get_value(features_of(x)), x).sign()
+    elif kind == "adversary":  # adversary.py's learned attacks; the random starts from each lane's generator
+        delta = adversary.delta(agent, obs_raw, state, start, radius, _uniform(obs_raw.shape, attacked, generators),
+                                steps)
     elif kind in ITERATIVE:
         delta = iterative_attack(kind, agent, obs_raw, state, start, radius, attacked, generators, steps, step_scale,
                                  restarts, prev_features, has_prev, threshold, kappa)
@@ -426,6 +438,7 @@ class Setting:
     record: bool = False
     max_steps: Optional[int] = None
     frames: bool = False  # render every step (VIDEO_ENV) with what the detector said, for --video
+    adversary: Optional[object] = None  # adversary.LearnedAttack of an --adversary row
 
 
 def run_block(agent, setting, block, block_size, indices):
@@ -463,7 +476,8 @@ def run_block(agent, setting, block, block_size, indices):
             attacked = torch.tensor([run and s.kind != "none" and mask_rngs[lane].random() < p
                                      for lane, run in enumerate(running)])
             obs_seen = attack_observation(s.kind, agent, obs, state, start, s.radius, attacked, generators, s.steps,
-                                          s.step_scale, s.restarts, s.noise, prev, has_prev, s.threshold, s.kappa)
+                                          s.step_scale, s.restarts, s.noise, prev, has_prev, s.threshold, s.kappa,
+                                          s.adversary)
             obs_norm = agent.normalize(obs_seen)
             if has_detector and prev is not None:
                 obs_pred, _, logit = agent.detect(prev, obs_norm)
@@ -617,7 +631,7 @@ def calibrate(agent, env_id, episodes, seed, fpr, noise=None, block_size=25, poo
 
 
 def row_setting(agent, env_id, kind, eps, p_attack, attack_space, steps, noise_std, seed, calibrated_threshold, kappa,
-                correct, repair_eps, repair_space, step_scale, restarts, max_steps, frames=False):
+                correct, repair_eps, repair_space, step_scale, restarts, max_steps, frames=False, adversary=None):
     """The Setting of one (attack, eps) row: the eps ball and the noise in raw units, the threshold the detector
     (and the adaptive attacks) work at (the calibrated one, else logit 0), and the repair ball."""
     threshold = 0.0 if calibrated_threshold is None else calibrated_threshold
@@ -626,19 +640,19 @@ def row_setting(agent, env_id, kind, eps, p_attack, attack_space, steps, noise_s
         raise ValueError("--correct project needs the repair ball's eps (the training eps, never the attacker's)")
     repair_radius = attack_scale(agent, repair_eps or 0.0, None, repair_space or attack_space)[0]
     return Setting(env_id, kind, seed, radius, p_attack, steps, step_scale, restarts, noise, threshold, kappa, correct,
-                   repair_radius, max_steps=max_steps, frames=frames)
+                   repair_radius, max_steps=max_steps, frames=frames, adversary=adversary)
 
 
 def evaluate(agent, env_id, kind, episodes, eps, p_attack, attack_space, steps=10, noise_std=None, seed=1_000_000,
              calibrated_threshold=None, kappa=1.0, correct="none", repair_eps=None, repair_space=None, step_scale=2.5,
-             restarts=1,
-             block_size=25, pool=None, progress=True, max_steps=None, indices=None):
+             restarts=1, block_size=25, pool=None, progress=True, max_steps=None, indices=None, adversary=None):
     """One (checkpoint, attack, eps) row: returns and detection metrics. noise_std in the units of eps; the repair
-    ball of --correct project is repair_eps in repair_space units (default: the attack space)."""
+    ball of --correct project is repair_eps in repair_space units (default: the attack space). adversary: (path,
+    LearnedAttack, its checkpoint) of an --adversary row."""
     started = time.time()
     setting = row_setting(agent, env_id, kind, eps, p_attack, attack_space, steps, noise_std, seed,
                           calibrated_threshold, kappa, correct, repair_eps, repair_space, step_scale, restarts,
-                          max_steps)
+                          max_steps, adversary=adversary and adversary[1])
     runs = run_episodes(agent, setting, episodes, block_size, indices=indices, progress=progress, pool=pool)
     returns = np.array([r["ret"] for r in runs])
     iterative = kind in ITERATIVE
@@ -656,12 +670,40 @@ def evaluate(agent, env_id, kind, episodes, eps, p_attack, attack_space, steps=1
         "mean": float(returns.mean()), "std": float(returns.std()),
         "best": float(returns.max()), "worst": float(returns.min()),
         "returns": [float(r) for r in returns], "lengths": [r["length"] for r in runs], "detection": None,
+        "adversary": adversary and adversary_record(*adversary),
     }
     if hasattr(agent, "detect"):
         cat = lambda key: np.concatenate([np.asarray(r[key], dtype=float) for r in runs])  # noqa: E731
         result["detection"] = detection_metrics(cat("labels"), cat("logits"), cat("starts"),
                                                 calibrated_threshold=calibrated_threshold)
     return result
+
+
+def adversary_record(path, attack, checkpoint):
+    """What a row records of its --adversary: which file, which kind, trained how long against which victim."""
+    return {"path": path, "kind": attack.kind, "kappa": checkpoint.get("kappa"), "eps": checkpoint.get("eps"),
+            "global_step": checkpoint.get("global_step"), "victim": checkpoint.get("victim", {}).get("path"),
+            "victim_sha256": checkpoint.get("victim", {}).get("sha256")}
+
+
+def row_label(r):
+    """A row's attack as the tables name it: the attack, or an adversary's kind and file."""
+    if r["attack"] != "adversary":
+        return r["attack"]
+    return f"{r['adversary']['kind']}:{os.path.basename(r['adversary']['path'])}"
+
+
+def worst_case(entry):
+    """The robust-RL summary of one checkpoint: natural return, each attack's mean return and, with a detector,
+    recall at the calibrated threshold; the worst case is the attack with the lowest mean return."""
+    rows = {row_label(r): r for r in entry["results"]}
+    natural = rows.get("none")
+    attacks = {label: r["mean"] for label, r in rows.items() if label != "none"}
+    worst = min(attacks, key=attacks.get) if attacks else None
+    recall = {label: ((r["detection"] or {}).get("calibrated") or {}).get("recall") for label, r in rows.items()
+              if label != "none"}
+    return {"natural": natural and natural["mean"], "attacks": attacks, "worst_case": worst and attacks[worst],
+            "worst_attack": worst, "calibrated_recall": recall if entry["calibrated_threshold"] is not None else None}
 
 
 def fmt(x, pct=False):
@@ -675,7 +717,7 @@ def print_tables(report):
     print("\n| checkpoint | setting | eps | mean ± std | best | worst | detection acc. |")
     print("| --- | --- | --- | --- | --- | --- | --- |")
     for path, r in rows:
-        setting = "Clean" if r["attack"] == "none" else f"Attacked ({r['attack']})"
+        setting = "Clean" if r["attack"] == "none" else f"Attacked ({row_label(r)})"
         acc = fmt(r["detection"]["accuracy"], True) if r["detection"] else "-"
         print(f"| {path} | {setting} | {r['eps']:g} | {r['mean']:.2f} ± {r['std']:.2f} | {r['best']:.2f} | "
               f"{r['worst']:.2f} | {acc} |")
@@ -687,7 +729,7 @@ def print_tables(report):
             d = r["detection"]
             if d:
                 cal = d["calibrated"] or {}
-                print(f"| {path} | {r['attack']} | {r['eps']:g} | {fmt(d['precision'], True)} | "
+                print(f"| {path} | {row_label(r)} | {r['eps']:g} | {fmt(d['precision'], True)} | "
                       f"{fmt(d['recall'], True)} | "
                       f"{fmt(d['f1'], True)} | {fmt(d['false_positive_rate'], True)} | {fmt(d['roc_auc'])} | "
                       f"{fmt(cal.get('recall'), True)} | {fmt(cal.get('false_positive_rate'), True)} | "
@@ -735,11 +777,20 @@ def check(args):
         fail("--kappa must be a finite number >= 0 and --calibration-fpr in (0, 1)")
     if args.video is not None and (not args.video_episodes or min(args.video_episodes) < 0):
         fail("--video-episodes must be episode indices >= 0")
+    if "adversary" in args.attack and not args.adversary:
+        fail("--attack adversary needs --adversary PATH (an adversary.py checkpoint)")
     if args.calibration_noise and (args.eps is not None and len(args.eps) != 1 or args.calibration_episodes == 0):
         fail("--calibration-noise calibrates on one noise level: give one --eps and --calibration-episodes >= 1")
 
 
 def main(args):
+    if args.protocol == "robust-rl":
+        import dataclasses
+
+        attack = ROBUST_RL["attack"] + (["adversary"] if args.adversary else [])
+        args = dataclasses.replace(args, **{**ROBUST_RL, "attack": attack})
+        print(f"protocol robust-rl: eps 0.15 normalized, every step, {args.episodes} episodes, deterministic; "
+              f"attacks {' '.join(attack)}", flush=True)
     check(args)
     if args.video and "MUJOCO_GL" not in os.environ and not os.environ.get("DISPLAY"):
         os.environ["MUJOCO_GL"] = "egl"  # headless: MuJoCo reads it when it is first imported, in load() below
@@ -748,6 +799,14 @@ def main(args):
              "MUJOCO_GL=egl")
     torch.distributions.Distribution.set_default_validate_args(False)
     loaded = [(path, *load(path)) for path in args.checkpoints]  # every file checked before any episode runs
+    adversaries = []
+    if args.adversary and "adversary" in args.attack:
+        import adversary
+
+        adversaries = [(p, *adversary.load_adversary(p)) for p in args.adversary]
+        for _, agent, checkpoint in loaded:  # each adversary must fit each checkpoint's env and dims
+            for p in args.adversary:
+                adversary.load_adversary(p, checkpoint["env_id"], agent.obs_dim, agent.act_dim)
     if args.video:
         check_rendering(loaded[0][2]["env_id"])
     for path, agent, _ in loaded:
@@ -760,7 +819,8 @@ def main(args):
     try:
         for n, (path, agent, checkpoint) in enumerate(loaded):  # --video: of the first checkpoint
             report["checkpoints"].append(evaluate_checkpoint(args, path, agent, checkpoint, noise_std_at, pool,
-                                                             video=bool(args.video) and n == 0))
+                                                             video=bool(args.video) and n == 0,
+                                                             adversaries=adversaries))
     finally:
         if pool is not None:
             pool.terminate()
@@ -785,7 +845,7 @@ def render_video(path, agent, setting, episodes, block_size, out, stride):
     print(f"{path}: wrote {out} ({count} frames: episodes {episodes}, {setting.kind})")
 
 
-def evaluate_checkpoint(args, path, agent, checkpoint, noise_std_at, pool, video=False):
+def evaluate_checkpoint(args, path, agent, checkpoint, noise_std_at, pool, video=False, adversaries=()):
     """Every row of one checkpoint: calibration first (for a detector), then each eps and attack; with video, then
     --video of the first attack and eps."""
     train = checkpoint["args"]
@@ -807,21 +867,29 @@ def evaluate_checkpoint(args, path, agent, checkpoint, noise_std_at, pool, video
     entry = {"path": path, "algo": checkpoint["algo"], "env_id": checkpoint["env_id"],
              "global_step": checkpoint.get("global_step"), "train_seed": train.get("seed"),
              "calibrated_threshold": threshold, "calibration_noise_std": noise and noise[1], "results": []}
+    rows = [(kind, None) for kind in args.attack if kind != "adversary"]
+    rows += [("adversary", adv) for adv in adversaries] if "adversary" in args.attack else []
     for eps in args.eps or [train.get("eps", 0.15)]:
-        for kind in args.attack:
+        for kind, adv in rows:
             r = evaluate(agent, checkpoint["env_id"], kind, args.episodes, eps, p_attack, space, args.attack_steps,
                          noise_std_at(eps), args.seed, threshold, args.kappa, args.correct, repair_eps, repair_space,
-                         args.step_scale, args.restarts, **blocks)
+                         args.step_scale, args.restarts, **blocks, adversary=adv)
             entry["results"].append(r)
+            kind = row_label(r)
             acc = fmt(r["detection"]["accuracy"], True) if r["detection"] else "- (no detector)"
             repaired = f", {r['corrected_steps']} steps repaired ({args.correct})" if args.correct != "none" else ""
             print(f"{path} {kind} eps {eps:g}: return {r['mean']:.1f} ± {r['std']:.1f}, detection acc. {acc}"
                   f"{repaired}, {r['episodes']} episodes in {r['seconds']:.0f} s", flush=True)
+    if args.protocol:
+        entry["robust_rl"] = summary = worst_case(entry)
+        print(f"{path}: natural {summary['natural']:.1f}, worst case {summary['worst_case']:.1f} "
+              f"({summary['worst_attack']})", flush=True)
     if video:
         eps = (args.eps or [train.get("eps", 0.15)])[0]
         setting = row_setting(agent, checkpoint["env_id"], args.attack[0], eps, p_attack, space, args.attack_steps,
                               noise_std_at(eps), args.seed, threshold, args.kappa, args.correct, repair_eps,
-                              repair_space, args.step_scale, args.restarts, args.max_steps, frames=True)
+                              repair_space, args.step_scale, args.restarts, args.max_steps, frames=True,
+                              adversary=adversaries[0][1] if args.attack[0] == "adversary" and adversaries else None)
         render_video(path, agent, setting, args.video_episodes, args.block_size, args.video, args.video_stride)
     return entry
 
