@@ -63,6 +63,9 @@ class Args:
     """GAE lambda"""
     log_std_init: float = 0.0
     """the adversary's initial action log-std"""
+    victim_actions: Literal["sample", "mean"] = "sample"
+    """how the victim acts while the adversary trains: sample (stochastic, as published) or mean (as it is
+    evaluated)"""
     hidden: int = 64
     """width of the two tanh layers of the adversary's policy and value, and of robust Sarsa's Q"""
     rs_eps: float = 0.1
@@ -87,9 +90,9 @@ class Args:
 
 
 def check_args(args):
-    plumbing.check_args(args)
     if not args.victim:
         plumbing.fail("--victim is required: the checkpoint to attack")
+    plumbing.check_args(args)
     for name in ("rs_eps", "rs_lambda", "calibration_fpr"):
         if not (np.isfinite(getattr(args, name)) and getattr(args, name) >= 0):
             plumbing.fail(f"--{name.replace('_', '-')} must be a finite number >= 0, got {getattr(args, name)}")
@@ -237,12 +240,13 @@ def load_adversary(path, env_id=None, obs_dim=None, act_dim=None):
 
 class VictimEnv:
     """num_envs copies of the victim's env with the victim inside, as the adversary's vectorized env. Each step the
-    adversary's action becomes the victim's perturbation, the victim acts (sampling: it is stochastic while the
-    adversary trains), and the adversary is paid -r_victim - kappa * 1[the detector flags]. The adversary sees
+    adversary's action becomes the victim's perturbation, the victim acts (--victim-actions: sampling, as
+    published, or its mean), and the adversary is paid -r_victim - kappa * 1[the detector flags]. The adversary sees
     the clean observation, normalized by the victim's frozen statistics."""
 
-    def __init__(self, victim, env_id, num_envs, kind, radius, kappa, threshold, seed):
+    def __init__(self, victim, env_id, num_envs, kind, radius, kappa, threshold, seed, victim_actions="sample"):
         self.victim, self.kind, self.radius, self.kappa, self.threshold = victim, kind, radius, kappa, threshold
+        self.sample = victim_actions == "sample"
         self.envs = [gym.make(env_id) for _ in range(num_envs)]
         self.low, self.high = self.envs[0].action_space.low, self.envs[0].action_space.high
         self.num_envs, self.seed = num_envs, seed
@@ -277,7 +281,8 @@ class VictimEnv:
             if self.has_detector and self.prev is not None:
                 flagged = (self.victim.detect(self.prev, seen_norm)[2] > self.threshold).numpy() & has_prev
             features, self.state = self.victim.step_lstm(seen_norm, self.state, self.start)
-            victim_action = self.victim.action_dist(features).sample().numpy()
+            dist = self.victim.action_dist(features)
+            victim_action = (dist.sample() if self.sample else dist.mean).numpy()
         self.prev = features
         rewards, dones, infos = np.zeros(self.num_envs, dtype=np.float32), np.zeros(self.num_envs, dtype=bool), []
         next_obs = self.obs_raw.clone()
@@ -377,7 +382,7 @@ def train_ppo(args, victim, info, threshold, run_dir, checkpoint_path, resumed):
     from stable_baselines3.common.vec_env import VecNormalize
 
     victim_env = VictimEnv(victim, info["env_id"], args.num_envs, args.kind, args.eps * unit(victim), args.kappa,
-                           threshold, args.seed + (resumed["global_step"] if resumed else 0))
+                           threshold, args.seed + (resumed["global_step"] if resumed else 0), args.victim_actions)
     envs = VecNormalize(sb3_vec_env(victim_env), norm_obs=False, norm_reward=True, gamma=args.gamma)
     batch = args.num_envs * args.num_steps
     model = PPO("MlpPolicy", envs, learning_rate=args.learning_rate, n_steps=args.num_steps,
@@ -411,12 +416,12 @@ def train_ppo(args, victim, info, threshold, run_dir, checkpoint_path, resumed):
             return True
 
         def _on_rollout_end(self):
-            done, victim_env.finished[:] = list(victim_env.finished), []
+            done, victim_env.finished[:] = list(victim_env.finished), []  # the episodes this rollout finished
+            flags = [f for _, f in done if f is not None]
+            curve["step"].append(self.num_timesteps)
+            curve["victim_return"].append(float(np.mean([r for r, _ in done])) if done else None)
+            curve["flagged"].append(float(np.mean(flags)) if flags else None)
             if done:
-                flags = [f for _, f in done if f is not None]
-                curve["step"].append(self.num_timesteps)
-                curve["victim_return"].append(float(np.mean([r for r, _ in done])))
-                curve["flagged"].append(float(np.mean(flags)) if flags else None)
                 self.logger.record("adversary/victim_return", curve["victim_return"][-1])
             if args.checkpoint_every and self.num_timesteps % args.checkpoint_every < batch:
                 write(self.num_timesteps)
@@ -528,21 +533,28 @@ def plot_curve(path, curve, title):
     plt.close(fig)
 
 
-if __name__ == "__main__":
-    args = plumbing.parse_args(Args)
+def setup(argv=None):
+    """Parse and check the flags, load the victim (and, with --resume, the run so far): one line and exit 2 on bad
+    input. Returns (args, the resumed checkpoint or None, victim, what the adversary records of it)."""
+    args = plumbing.parse_args(Args, argv)
     resumed = plumbing.load_resume(args.resume, ALGO, Args) if args.resume else None
     if resumed:  # the run goes on with its own flags, in its own folder
         args = Args(**{**resumed["args"], "resume": args.resume})
     check_args(args)
-    torch.set_num_threads(args.threads)
-    torch.distributions.Distribution.set_default_validate_args(False)
-    torch.manual_seed(args.seed)
-    np.random.seed(args.seed)
     victim, info = load_victim(args.victim)
     if resumed and resumed["victim"]["sha256"] != info["sha256"]:
         plumbing.fail(f"--resume {args.resume}: trained against another victim than {args.victim}")
     if args.kappa > 0 and not hasattr(victim, "detect"):
         plumbing.fail(f"--kappa {args.kappa}: the victim {args.victim} has no detector")
+    return args, resumed, victim, info
+
+
+if __name__ == "__main__":
+    args, resumed, victim, info = setup()
+    torch.set_num_threads(args.threads)
+    torch.distributions.Distribution.set_default_validate_args(False)
+    torch.manual_seed(args.seed)
+    np.random.seed(args.seed)
     threshold = resumed["threshold"] if resumed else calibrated_threshold(victim, info["env_id"], args)
     run_name = f"{info['env_id']}__{args.exp_name}__{args.kind}__{args.seed}__{int(time.time())}"
     run_dir = os.path.dirname(os.path.abspath(args.resume)) if resumed else os.path.join(args.output_dir, run_name)

@@ -124,9 +124,7 @@ class Args:
     """show a progress bar"""
 
 
-def fail(message):
-    print(f"eval.py: error: {message}", file=sys.stderr)
-    sys.exit(2)
+fail = plumbing.fail  # one line naming the problem, exit status 2 (prefixed with the program run: eval.py, ...)
 
 
 def first_line(error):
@@ -803,10 +801,10 @@ def main(args):
     if args.adversary and "adversary" in args.attack:
         import adversary
 
-        adversaries = [(p, *adversary.load_adversary(p)) for p in args.adversary]
         for _, agent, checkpoint in loaded:  # each adversary must fit each checkpoint's env and dims
             for p in args.adversary:
                 adversary.load_adversary(p, checkpoint["env_id"], agent.obs_dim, agent.act_dim)
+        adversaries = [(p, *adversary.load_adversary(p)) for p in args.adversary]
     if args.video:
         check_rendering(loaded[0][2]["env_id"])
     for path, agent, _ in loaded:

@@ -1,0 +1,191 @@
+"""The learned attacks (adversary.py) and the robust-RL protocol (eval.py --protocol robust-rl), on the real envs."""
+import glob
+import json
+import os
+import signal
+import subprocess
+import sys
+import time
+
+import numpy as np
+import pytest
+import torch
+from conftest import run_eval_in_process, script
+
+import adversary
+import eval as eval_py
+
+TINY = ["--num-envs", "2", "--num-steps", "64", "--num-minibatches", "2", "--update-epochs", "1",
+        "--calibration-episodes", "1", "--threads", "1"]
+
+
+@pytest.fixture(scope="module")
+def tiny_adversaries(tiny_checkpoints, tmp_path_factory):
+    """One tiny adversary of each kind against the tiny TRIDENT run, trained side by side: {kind: adversary.pt}."""
+    victim = tiny_checkpoints["trident_ppo_lstm"]
+    flags = {"sa-rl": ["--kappa", "0.5"], "pa-ad": ["--calibration-episodes", "0"],
+             "rs": ["--rs-iterations", "12", "--num-steps", "32"]}
+    procs = {}
+    for kind, extra in flags.items():
+        cwd = tmp_path_factory.mktemp(kind)
+        command = [sys.executable, script("adversary.py"), "--victim", victim, "--kind", kind, *TINY,
+                   "--total-timesteps", "256", *extra]
+        procs[kind] = (cwd, subprocess.Popen(command, cwd=cwd, stdout=subprocess.PIPE, stderr=subprocess.PIPE,
+                                             text=True))
+    paths = {}
+    for kind, (cwd, proc) in procs.items():
+        out, err = proc.communicate(timeout=300)
+        assert proc.returncode == 0, err
+        (paths[kind],) = glob.glob(str(cwd / "runs" / "*" / "adversary.pt"))
+        assert os.path.isfile(os.path.join(os.path.dirname(paths[kind]), "curve.png"))
+    return paths
+
+
+def victim_and_state(checkpoint, lanes=4):
+    victim, _ = eval_py.load(checkpoint)
+    obs = torch.as_tensor(np.random.default_rng(0).normal(size=(lanes, victim.obs_dim)), dtype=torch.float32)
+    return victim, obs, victim.zero_state(lanes), torch.ones(lanes)
+
+
+@pytest.mark.parametrize("kind", ["random", "critic", "pgd", "mad", "sa-rl", "pa-ad", "rs"])
+def test_each_protocol_attack_stays_in_the_normalized_eps_ball(kind, tiny_checkpoints, tiny_adversaries):
+    victim, obs, state, start = victim_and_state(tiny_checkpoints["trident_ppo_lstm"])
+    radius, _ = eval_py.attack_scale(victim, 0.15, None, "normalized")
+    learned = adversary.load_adversary(tiny_adversaries[kind])[0] if kind in adversary.KINDS else None
+    seen = eval_py.attack_observation("adversary" if learned else kind, victim, obs, state, start, radius,
+                                      adversary=learned)
+    in_normalized_units = (seen - obs) / torch.sqrt(victim.obs_var + 1e-8)
+    assert in_normalized_units.abs().max() <= 0.15 * (1 + 1e-5) and (seen != obs).any()
+
+
+def test_the_adversarys_reward_is_minus_the_victims(tiny_checkpoints):
+    victim, _, _, _ = victim_and_state(tiny_checkpoints["trident_ppo_lstm"])
+    radius = 0.15 * adversary.unit(victim)
+    for kappa in (0.0, 2.0):  # and kappa less per flagged step
+        env = adversary.VictimEnv(victim, "HalfCheetah-v5", 2, "sa-rl", radius, kappa, threshold=-1e9, seed=0)
+        env.reset()
+        paid, got = np.zeros(2), np.zeros(2)
+        for _ in range(20):
+            _, rewards, _, _ = env.step(np.random.default_rng(1).uniform(-1, 1, (2, victim.obs_dim)))
+            paid += rewards
+        got = env.victim_return
+        assert np.allclose(paid, -got - kappa * env.flagged, atol=1e-3) and (kappa == 0 or env.flagged.sum() == 38)
+        env.close()
+
+
+def test_interval_bounds_contain_q_at_sampled_points():
+    torch.manual_seed(0)
+    q = adversary.QNet(17, 6, 64)
+    obs, action, radius = torch.randn(32, 17), torch.rand(32, 6) * 2 - 1, 0.3
+    low, high = q.bounds(obs, action, radius)
+    for _ in range(50):
+        inside = action + (torch.rand_like(action) * 2 - 1) * radius
+        value = q(obs, inside)
+        assert (low <= value + 1e-5).all() and (value <= high + 1e-5).all()
+    corner = q(obs, action + radius)  # the bounds are not vacuous: a corner's Q lies inside and near them
+    assert (high - low).max() < 10 and (low <= corner + 1e-5).all()
+
+
+def test_the_plain_layers_eval_runs_are_sb3s_policy_mean(tiny_adversaries):
+    from stable_baselines3.common.policies import ActorCriticPolicy
+
+    checkpoint = torch.load(tiny_adversaries["sa-rl"], weights_only=True)
+    space = lambda n, bound: __import__("gymnasium").spaces.Box(-bound, bound, (n,), np.float32)  # noqa: E731
+    policy = ActorCriticPolicy(space(17, np.inf), space(17, 1.0), lambda _: 0.0, net_arch=dict(pi=[64, 64], vf=[64, 64]),
+                               activation_fn=torch.nn.Tanh)
+    policy.load_state_dict(checkpoint["state_dict"])
+    obs = torch.randn(8, 17)
+    with torch.no_grad():
+        torch.testing.assert_close(adversary.LearnedAttack(checkpoint).net(obs),
+                                   policy.get_distribution(obs).distribution.mean)
+    assert checkpoint["kappa"] == 0.5 and checkpoint["threshold"] != 0.0  # calibrated, as eval.py calibrates
+
+
+def test_a_tiny_adversary_round_trips_through_eval_and_the_protocol_is_deterministic(tiny_checkpoints,
+                                                                                   tiny_adversaries, tmp_path, capsys):
+    victim = tiny_checkpoints["trident_ppo_lstm"]
+    runs = []
+    for run in range(2):
+        out = tmp_path / f"protocol{run}.json"
+        code, stdout, err = run_eval_in_process([victim, "--protocol", "robust-rl", "--adversary",
+                                                 *tiny_adversaries.values(), "--max-steps", "5",
+                                                 "--calibration-episodes", "1", "--json", str(out)], capsys)
+        assert code == 0, err
+        runs.append(json.loads(out.read_text())["checkpoints"][0])
+    labels = [eval_py.row_label(r) for r in runs[0]["results"]]
+    assert labels[:5] == ["none", "random", "critic", "pgd", "mad"] and len(labels) == 8
+    assert all(r["episodes"] == 50 and r["p_attack"] == 1.0 and r["attack_space"] == "normalized"
+               for r in runs[0]["results"])
+    assert [r["returns"] for r in runs[0]["results"]] == [r["returns"] for r in runs[1]["results"]]
+    summary = runs[0]["robust_rl"]
+    assert summary["worst_case"] == min(summary["attacks"].values()) and summary["worst_attack"] in labels
+    assert set(summary["calibrated_recall"]) == set(labels[1:])
+
+
+def test_a_damaged_or_foreign_adversary_is_refused_in_one_line(tiny_checkpoints, tiny_adversaries, tmp_path, capsys):
+    victim = tiny_checkpoints["trident_ppo_lstm"]
+    checkpoint = torch.load(tiny_adversaries["sa-rl"], weights_only=True)
+    bad = {"empty.pt": b"", "garbage.pt": b"PK\x03\x04 not really a zip"}
+    for name, content in bad.items():
+        (tmp_path / name).write_bytes(content)
+    for name, change in {"hopper.pt": {"victim": {**checkpoint["victim"], "env_id": "Hopper-v5"}},
+                         "wider.pt": {"obs_dim": 11}, "victim.pt": {"algo": "trident_ppo_lstm"}}.items():
+        torch.save({**checkpoint, **change}, tmp_path / name)
+    expected = {"empty.pt": "not a readable adversary checkpoint", "garbage.pt": "not a readable adversary",
+                "hopper.pt": "trained against a Hopper-v5 victim", "wider.pt": "made for 11 observation",
+                "victim.pt": "not an adversary checkpoint"}
+    for name, message in expected.items():
+        code, _, err = run_eval_in_process([victim, "--attack", "adversary", "--adversary", str(tmp_path / name),
+                                            "--episodes", "1", "--max-steps", "2"], capsys)
+        assert code == 2 and message in err and len(err.strip().splitlines()) == 1, (name, err)
+
+
+@pytest.mark.parametrize("flags, message", [
+    ([], "--victim is required"),
+    (["--victim", "nowhere.pt"], "nowhere.pt: no such file"),
+    (["--victim", "{sb3}", "--kappa", "1"], "has no detector"),
+    (["--victim", "{trident}", "--eps", "-1"], "--eps must be a finite number >= 0"),
+    (["--victim", "{trident}", "--num-minibatches", "3"], "--num-minibatches 3 must divide"),
+])
+def test_bad_adversary_flags_are_refused_in_one_line(flags, message, tiny_checkpoints, tmp_path, capsys,
+                                                     monkeypatch):
+    """In this process, adversary.py's start (parse, check, load the victim); the command line is tested below."""
+    flags = [f.format(sb3=tiny_checkpoints["sb3_baseline"], trident=tiny_checkpoints["trident_ppo_lstm"])
+             for f in flags]
+    monkeypatch.chdir(tmp_path)
+    with pytest.raises(SystemExit) as e:
+        adversary.setup(flags)
+    err = capsys.readouterr().err
+    assert e.value.code == 2 and message in err and "Traceback" not in err, err
+    assert len(err.strip().splitlines()) == 1 and not (tmp_path / "runs").exists()
+
+
+def test_an_adversary_run_killed_part_way_resumes_and_finishes(tiny_checkpoints, tmp_path):
+    total, interval = 4096, 512
+    command = [sys.executable, script("adversary.py"), "--victim", tiny_checkpoints["trident_ppo_lstm"], *TINY,
+               "--total-timesteps", str(total), "--checkpoint-every", str(interval), "--calibration-episodes", "0"]
+    proc = subprocess.Popen(command, cwd=tmp_path, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
+    deadline = time.time() + 300
+
+    def saved_step(path):
+        try:
+            return torch.load(path, weights_only=True)["global_step"]
+        except (FileNotFoundError, EOFError, RuntimeError):
+            return -1
+
+    while time.time() < deadline and not glob.glob(str(tmp_path / "runs" / "*" / "adversary.pt")):
+        time.sleep(0.1)
+    (path,) = glob.glob(str(tmp_path / "runs" / "*" / "adversary.pt"))
+    while time.time() < deadline and saved_step(path) < 2 * interval:
+        time.sleep(0.05)
+    os.kill(proc.pid, signal.SIGKILL)
+    proc.wait()
+    killed_at = saved_step(path)
+    assert 0 < killed_at < total
+    resumed = subprocess.run([sys.executable, script("adversary.py"), "--resume", path], cwd=tmp_path,
+                             capture_output=True, text=True, timeout=300)
+    assert resumed.returncode == 0, resumed.stderr
+    checkpoint = torch.load(path, weights_only=True)
+    assert checkpoint["global_step"] == total and glob.glob(str(tmp_path / "runs" / "*")) == [os.path.dirname(path)]
+    steps = checkpoint["curve"]["step"]
+    assert steps == sorted(steps) and steps[-1] == total and killed_at in steps  # the curve goes on from the kill
