@@ -434,7 +434,7 @@ def train_ppo(args, victim, info, threshold, run_dir, checkpoint_path, resumed):
 
 
 def train_rs(args, victim, info, run_dir, checkpoint_path, resumed):
-    """Robust Sarsa on the victim's own transitions (deterministic, clean), rollout by rollout: each is trained on
+    """Robust Sarsa on the victim's own transitions (its stochastic policy, clean), rollout by rollout: each is trained on
     for --update-epochs x --num-minibatches with a SmoothL1 TD loss, target r + gamma Q(s', a') of the same env's
     next step, plus rs_lambda * mean(max(ub - Q, Q - lb)^2) over the action's interval ball."""
     envs = [gym.make(info["env_id"]) for _ in range(args.num_envs)]
@@ -461,7 +461,7 @@ def train_rs(args, victim, info, run_dir, checkpoint_path, resumed):
         with torch.no_grad():
             for t in range(T + 1):
                 features, next_state = victim.step_lstm(victim.normalize(obs_raw), state, start)
-                action = victim.action_dist(features).mean.clamp(-1, 1)
+                action = victim.action_dist(features).sample().clamp(-1, 1)  # its own (stochastic) policy's actions
                 obs_b[t], act_b[t] = victim.normalize(obs_raw), action
                 if t == T:  # (s_T, a_T) completes the last transition; the next rollout steps from s_T again
                     break

@@ -777,6 +777,8 @@ def check(args):
         fail("--video-episodes must be episode indices >= 0")
     if "adversary" in args.attack and not args.adversary:
         fail("--attack adversary needs --adversary PATH (an adversary.py checkpoint)")
+    if args.adversary and "adversary" not in args.attack:
+        fail("--adversary is evaluated under --attack adversary (or --protocol robust-rl)")
     if args.calibration_noise and (args.eps is not None and len(args.eps) != 1 or args.calibration_episodes == 0):
         fail("--calibration-noise calibrates on one noise level: give one --eps and --calibration-episodes >= 1")
 

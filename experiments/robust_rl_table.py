@@ -1,0 +1,130 @@
+"""results/tables/robust_rl.{md,json} from results/robust_rl/<victim>.json (eval.py --protocol robust-rl) and
+<victim>_paper.json (the paper's raw eps 0.15 at p 0.3): per model and seed, the natural return, each attack (RS,
+SA-RL: the minimum over the grid's final adversaries), the worst case and the attack that reached it, recall at the
+calibrated threshold per attack, the median agent per model beside the published HalfCheetah-v2 numbers.
+
+    python experiments/robust_rl.py table
+"""
+import json
+import os
+
+ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
+OUT = os.path.join(ROOT, "results", "robust_rl")
+TABLE = os.path.join(ROOT, "results", "tables", "robust_rl")
+MODELS = {  # model -> the victims' checkpoint names, seeds 1-3
+    "SB3 PPO (clean)": [f"sb3_seed{s}_1M" for s in (1, 2, 3)],
+    "TRIDENT (default)": [f"paper_trident_ppo_lstm_seed{s}_2M" for s in (1, 2, 3)],
+    "TRIDENT without detector (nodetect)": [f"nodetect_seed{s}_1M" for s in (1, 2, 3)],
+    "TRIDENT mixture": [f"trident_mixture_seed{s}_2M" for s in (1, 2, 3)],
+}
+COLUMNS = ["random", "critic", "pgd", "mad", "rs", "sa-rl", "pa-ad", "sa-rl detector-aware"]
+PUBLISHED = [  # HalfCheetah-v2 on MuJoCo 1.5, eps 0.15: ../shared/reference/robust_rl_protocol.md's sources
+    ("vanilla PPO", 7116.7, -660.5, "ATLA_robust_RL README"),
+    ("SA-PPO", 3631.5, 3027.9, "ATLA_robust_RL README"),
+    ("ATLA-PPO (LSTM) + SA regularizer", 6156.5, 5058.2, "ATLA_robust_RL README (suite without PA-AD)"),
+    ("PA-ATLA-PPO", 6289, 3840, "paad_adv_rl README (learned evasion attack)"),
+    ("WocaR-PPO", 6032, 4269, "WocaR-RL README (learned evasion attack)"),
+]
+
+
+def column(row):
+    """The table column of an eval row: its attack, or its adversary's kind (detector-aware when kappa > 0)."""
+    if row["attack"] != "adversary":
+        return row["attack"]
+    kind = row["adversary"]["kind"]
+    return f"{kind} detector-aware" if (row["adversary"]["kappa"] or 0) > 0 else kind
+
+
+def model_row(name):
+    path = os.path.join(OUT, f"{name}.json")
+    if not os.path.isfile(path):
+        return None
+    (entry,) = json.load(open(path))["checkpoints"]
+    natural = next(r for r in entry["results"] if r["attack"] == "none")
+    cells = {}  # column -> the strongest row of that column (lowest mean return)
+    for r in entry["results"]:
+        col = column(r)
+        if col != "none" and (col not in cells or r["mean"] < cells[col]["mean"]):
+            cells[col] = r
+    recall = lambda r: ((r["detection"] or {}).get("calibrated") or {}).get("recall")  # noqa: E731
+    attacks = {col: {"mean": r["mean"], "std": r["std"], "recall": recall(r),
+                     "adversary": r["adversary"] and os.path.basename(r["adversary"]["path"]),
+                     "configs": sum(column(x) == col for x in entry["results"])} for col, r in cells.items()}
+    worst = min(attacks, key=lambda c: attacks[c]["mean"])
+    row = {"victim": name, "path": entry["path"], "natural": natural["mean"], "natural_std": natural["std"],
+           "episodes": natural["episodes"], "attacks": attacks, "worst_case": attacks[worst]["mean"],
+           "worst_attack": worst, "calibrated_threshold": entry["calibrated_threshold"], "paper_setting": None}
+    paper = os.path.join(OUT, f"{name}_paper.json")
+    if os.path.isfile(paper):
+        (p,) = json.load(open(paper))["checkpoints"]
+        row["paper_setting"] = {r["attack"]: {"mean": r["mean"], "recall": recall(r)} for r in p["results"]}
+    return row
+
+
+def fmt(x, pct=False):
+    if x is None:
+        return "not run"
+    return f"{100 * x:.1f}%" if pct else f"{x:.0f}"
+
+
+def main():
+    models = {m: [model_row(v) for v in victims] for m, victims in MODELS.items()}
+    lines = ["# TRIDENT in the robust-RL table", "",
+             "HalfCheetah-v5, eps 0.15 in each victim's running-normalized units, every step attacked, the victim's "
+             "mean action, 50 episodes (`eval.py --protocol robust-rl`); RS and SA-RL: the lowest mean return over "
+             "the grid's final adversaries (`experiments/robust_rl.py`). \"not run\": no evaluation yet.", "",
+             "| model | seed | natural | " + " | ".join(COLUMNS) + " | worst case (attack) |",
+             "| --- | --- | --- | " + " | ".join("---" for _ in COLUMNS) + " | --- |"]
+    for model, rows in models.items():
+        for seed, row in zip((1, 2, 3), rows):
+            if row is None:
+                missing = " | ".join("not run" for _ in COLUMNS)
+                lines.append(f"| {model} | {seed} | not run | {missing} | not run |")
+                continue
+            cells = [fmt(row["attacks"].get(c, {}).get("mean")) for c in COLUMNS]
+            lines.append(f"| {model} | {seed} | {fmt(row['natural'])} | " + " | ".join(cells)
+                         + f" | **{fmt(row['worst_case'])}** ({row['worst_attack']}) |")
+    lines += ["", "Recall of the detector at its calibrated threshold (1% of clean calibration steps flagged), per "
+              "attack:", "", "| model | seed | " + " | ".join(COLUMNS) + " |",
+              "| --- | --- | " + " | ".join("---" for _ in COLUMNS) + " |"]
+    for model, rows in models.items():
+        for seed, row in zip((1, 2, 3), rows):
+            if row is not None and row["calibrated_threshold"] is not None:
+                cells = [fmt(row["attacks"].get(c, {}).get("recall"), True) for c in COLUMNS]
+                lines.append(f"| {model} | {seed} | " + " | ".join(cells) + " |")
+    lines += ["", "The median agent (by worst case) of each model, beside the published numbers (HalfCheetah-v2 on "
+              "MuJoCo 1.5, their own suites and grids: not directly comparable):", "",
+              "| method | natural | worst case | runs | source |", "| --- | --- | --- | --- | --- |"]
+    medians = {}
+    for model, rows in models.items():
+        done = sorted([r for r in rows if r is not None], key=lambda r: r["worst_case"])
+        if not done:
+            lines.append(f"| {model} (ours, v5) | not run | not run | 0 | |")
+            continue
+        median = done[(len(done) - 1) // 2]
+        medians[model] = {"victim": median["victim"], "runs": len(done), "natural": median["natural"],
+                          "worst_case": median["worst_case"], "worst_attack": median["worst_attack"]}
+        lines.append(f"| {model} (ours, v5) | {fmt(median['natural'])} | {fmt(median['worst_case'])} "
+                     f"({median['worst_attack']}) | {len(done)} of 3 | results/robust_rl/{median['victim']}.json |")
+    for method, natural, worst, source in PUBLISHED:
+        lines.append(f"| {method} (v2) | {natural:g} | {worst:g} | | {source} |")
+    lines += ["", "The paper's own setting on the same models: raw eps 0.15 at p 0.3 (`--attack-space raw "
+              "--p-attack 0.3`), 50 episodes:", "", "| model | seed | clean | fgsm | random | critic | pgd | mad |",
+              "| --- | --- | --- | --- | --- | --- | --- | --- |"]
+    for model, rows in models.items():
+        for seed, row in zip((1, 2, 3), rows):
+            paper = row and row["paper_setting"]
+            if paper:
+                cells = [fmt(paper.get(a, {}).get("mean")) for a in ("none", "fgsm", "random", "critic", "pgd", "mad")]
+                lines.append(f"| {model} | {seed} | " + " | ".join(cells) + " |")
+    os.makedirs(os.path.dirname(TABLE), exist_ok=True)
+    with open(f"{TABLE}.md", "w") as f:
+        f.write("\n".join(lines) + "\n")
+    with open(f"{TABLE}.json", "w") as f:
+        json.dump({"models": models, "median": medians, "published_v2": PUBLISHED, "columns": COLUMNS}, f, indent=1)
+    print("\n".join(lines))
+    print(f"\nwrote {TABLE}.md and {TABLE}.json")
+
+
+if __name__ == "__main__":
+    main()
