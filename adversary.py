@@ -516,18 +516,18 @@ def plot_curve(path, curve, title):
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
-    fig, ax = plt.subplots(figsize=(6, 3.5))
+    fig, ax = plt.subplots(figsize=(7, 4))
     points = [(s, r) for s, r in zip(curve["step"], curve["victim_return"]) if r is not None]
     if points:
         ax.plot(*zip(*points), color="tab:red")
     ax.set_xlabel("adversary training steps")
-    ax.set_ylabel("victim's episode return (training, stochastic victim)")
+    ax.set_ylabel("victim's return, per rollout", color="tab:red")
     ax.set_title(title, fontsize=9)
     flags = [(s, f) for s, f in zip(curve["step"], curve.get("flagged", [])) if f is not None]
     if flags:
         twin = ax.twinx()
         twin.plot(*zip(*flags), color="tab:blue", alpha=0.6)
-        twin.set_ylabel("steps the detector flags", color="tab:blue")
+        twin.set_ylabel("steps its detector flags (calibrated)", color="tab:blue")
     fig.tight_layout()
     fig.savefig(path, dpi=80)
     plt.close(fig)
@@ -565,7 +565,8 @@ if __name__ == "__main__":
     else:
         global_step, seconds, steps, curve = train_ppo(args, victim, info, threshold, run_dir, checkpoint_path, resumed)
     plot_curve(os.path.join(run_dir, "curve.png"), curve,
-               f"{args.kind} (kappa {args.kappa:g}, lr {args.learning_rate:g}) vs {os.path.basename(args.victim)}")
+               f"{args.kind} (kappa {args.kappa:g}, lr {args.learning_rate:g}, victim actions {args.victim_actions}, "
+               f"T {args.num_envs * args.num_steps}) vs {os.path.basename(args.victim)}")
     last = next((r for r in reversed(curve["victim_return"]) if r is not None), float("nan"))
     print(f"step {global_step} victim return {last:.1f} SPS {int(steps / max(seconds, 1e-9))} seconds {seconds:.1f}")
     print(f"adversary saved to {checkpoint_path}")

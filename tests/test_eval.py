@@ -93,7 +93,7 @@ def lane_generators(seed=0):
     return [torch.Generator().manual_seed(seed + lane) for lane in range(B)]
 
 
-@pytest.mark.parametrize("kind", eval_py.ATTACKS)
+@pytest.mark.parametrize("kind", [k for k in eval_py.ATTACKS if k != "adversary"])  # learned: test_adversary.py
 @pytest.mark.parametrize("space", ["raw", "normalized"])
 def test_every_attack_stays_in_the_eps_ball_and_leaves_unattacked_lanes_alone(agent, kind, space):
     radius, noise = attack_scale(agent, EPS, 1.0, space)
@@ -292,7 +292,7 @@ def tiny_checkpoint(tiny_checkpoints):
 
 def test_eval_of_a_tiny_checkpoint_writes_every_field(tiny_checkpoint, tmp_path, capsys):
     out = tmp_path / "out" / "table.json"
-    attacks = list(eval_py.ATTACKS)
+    attacks = [a for a in eval_py.ATTACKS if a != "adversary"]  # learned attacks: test_adversary.py
     code, stdout, stderr = run_eval([tiny_checkpoint, "--attack", *attacks, "--episodes", "2", "--max-steps", "40",
                                      "--attack-steps", "2", "--calibration-episodes", "1", "--workers", "1",
                                      "--json", str(out)], capsys)
