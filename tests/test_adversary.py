@@ -120,6 +120,19 @@ def test_a_tiny_adversary_round_trips_through_eval_and_the_protocol_is_determini
     summary = runs[0]["robust_rl"]
     assert summary["worst_case"] == min(summary["attacks"].values()) and summary["worst_attack"] in labels
     assert set(summary["calibrated_recall"]) == set(labels[1:])
+    # the table tool reads such a file: one cell per attack kind, the worst over a kind's adversaries
+    sys.path.insert(0, os.path.join(os.path.dirname(script("eval.py")), "experiments"))
+    import robust_rl_table
+
+    (tmp_path / "rr").mkdir()
+    os.replace(tmp_path / "protocol0.json", tmp_path / "rr" / "paper_trident_ppo_lstm_seed1_2M.json")
+    robust_rl_table.OUT, robust_rl_table.TABLE = str(tmp_path / "rr"), str(tmp_path / "table")
+    robust_rl_table.main()
+    table = json.loads((tmp_path / "table.json").read_text())
+    (row, *missing) = table["models"]["TRIDENT (default)"]
+    assert row["worst_case"] == summary["worst_case"] and missing == [None, None]
+    assert set(row["attacks"]) == {"random", "critic", "pgd", "mad", "sa-rl detector-aware", "pa-ad", "rs"}
+    assert "not run" in (tmp_path / "table.md").read_text()
 
 
 def test_a_damaged_or_foreign_adversary_is_refused_in_one_line(tiny_checkpoints, tiny_adversaries, tmp_path, capsys):
