@@ -549,8 +549,8 @@ def setup(argv=None):
     return args, resumed, victim, info
 
 
-if __name__ == "__main__":
-    args, resumed, victim, info = setup()
+def main(args, resumed, victim, info):
+    """Train the adversary setup() describes; returns the path of its checkpoint."""
     torch.set_num_threads(args.threads)
     torch.distributions.Distribution.set_default_validate_args(False)
     torch.manual_seed(args.seed)
@@ -570,3 +570,8 @@ if __name__ == "__main__":
     last = next((r for r in reversed(curve["victim_return"]) if r is not None), float("nan"))
     print(f"step {global_step} victim return {last:.1f} SPS {int(steps / max(seconds, 1e-9))} seconds {seconds:.1f}")
     print(f"adversary saved to {checkpoint_path}")
+    return checkpoint_path
+
+
+if __name__ == "__main__":
+    main(*setup())

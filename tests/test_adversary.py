@@ -21,23 +21,18 @@ TINY = ["--num-envs", "2", "--num-steps", "64", "--num-minibatches", "2", "--upd
 
 @pytest.fixture(scope="module")
 def tiny_adversaries(tiny_checkpoints, tmp_path_factory):
-    """One tiny adversary of each kind against the tiny TRIDENT run, trained side by side: {kind: adversary.pt}."""
+    """One tiny adversary of each kind against the tiny TRIDENT run, trained in this process: {kind: adversary.pt}
+    (the command line is tested by the kill-and-resume test below)."""
     victim = tiny_checkpoints["trident_ppo_lstm"]
     flags = {"sa-rl": ["--kappa", "0.5"], "pa-ad": ["--calibration-episodes", "0"],
              "rs": ["--rs-iterations", "12", "--num-steps", "32"]}
-    procs = {}
-    for kind, extra in flags.items():
-        cwd = tmp_path_factory.mktemp(kind)
-        command = [sys.executable, script("adversary.py"), "--victim", victim, "--kind", kind, *TINY,
-                   "--total-timesteps", "256", *extra]
-        procs[kind] = (cwd, subprocess.Popen(command, cwd=cwd, stdout=subprocess.PIPE, stderr=subprocess.PIPE,
-                                             text=True))
     paths = {}
-    for kind, (cwd, proc) in procs.items():
-        out, err = proc.communicate(timeout=300)
-        assert proc.returncode == 0, err
-        (paths[kind],) = glob.glob(str(cwd / "runs" / "*" / "adversary.pt"))
+    for kind, extra in flags.items():
+        out = str(tmp_path_factory.mktemp(kind))
+        paths[kind] = adversary.main(*adversary.setup(["--victim", victim, "--kind", kind, *TINY, "--total-timesteps",
+                                                       "256", *extra, "--output-dir", out]))
         assert os.path.isfile(os.path.join(os.path.dirname(paths[kind]), "curve.png"))
+    torch.set_num_threads(1)
     return paths
 
 
@@ -174,7 +169,7 @@ def test_bad_adversary_flags_are_refused_in_one_line(flags, message, tiny_checkp
 
 
 def test_an_adversary_run_killed_part_way_resumes_and_finishes(tiny_checkpoints, tmp_path):
-    total, interval = 4096, 512
+    total, interval = 3072, 512
     command = [sys.executable, script("adversary.py"), "--victim", tiny_checkpoints["trident_ppo_lstm"], *TINY,
                "--total-timesteps", str(total), "--checkpoint-every", str(interval), "--calibration-episodes", "0"]
     proc = subprocess.Popen(command, cwd=tmp_path, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
