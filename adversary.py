@@ -371,7 +371,23 @@ def save(path, args, info, threshold, state_dict, out_dim, curve, global_step, r
         "out_dim": out_dim, "hidden": args.hidden, "state_dict": {k: v.detach().cpu() for k, v in state_dict.items()},
         "curve": curve, "global_step": int(global_step), "resume": resume,
         "versions": plumbing.versions(stable_baselines3=str(stable_baselines3.__version__)),
+        "adversary_py": source_version(),
     }, path)
+
+
+def source_version():
+    """This file's sha256 and the repository's commit: which adversary.py trained a checkpoint."""
+    import subprocess
+
+    with open(os.path.abspath(__file__), "rb") as f:
+        sha256 = hashlib.sha256(f.read()).hexdigest()
+    try:
+        out = subprocess.run(["git", "-C", os.path.dirname(os.path.abspath(__file__)), "rev-parse", "HEAD"],
+                             capture_output=True, text=True, timeout=10)
+        commit = out.stdout.strip() if out.returncode == 0 else None
+    except (OSError, subprocess.SubprocessError):
+        commit = None
+    return {"sha256": sha256, "commit": commit}
 
 
 def train_ppo(args, victim, info, threshold, run_dir, checkpoint_path, resumed):
@@ -434,9 +450,10 @@ def train_ppo(args, victim, info, threshold, run_dir, checkpoint_path, resumed):
 
 
 def train_rs(args, victim, info, run_dir, checkpoint_path, resumed):
-    """Robust Sarsa on the victim's own transitions (its stochastic policy, clean), rollout by rollout: each is trained on
-    for --update-epochs x --num-minibatches with a SmoothL1 TD loss, target r + gamma Q(s', a') of the same env's
-    next step, plus rs_lambda * mean(max(ub - Q, Q - lb)^2) over the action's interval ball."""
+    """Robust Sarsa on the victim's own transitions (its stochastic policy, clean), rollout by rollout: each is trained
+    on for --update-epochs x --num-minibatches with a SmoothL1 TD loss, target r + gamma Q(s', a') of the same env's
+    next step (r scaled by 1 - gamma), plus rs_lambda * mean(max(ub - Q, Q - lb)^2) over the action's interval
+    ball."""
     envs = [gym.make(info["env_id"]) for _ in range(args.num_envs)]
     low, high = envs[0].action_space.low, envs[0].action_space.high
     q = QNet(victim.obs_dim, victim.act_dim, args.hidden)
@@ -480,7 +497,9 @@ def train_rs(args, victim, info, run_dir, checkpoint_path, resumed):
                 obs_raw = next_obs
         radius = args.rs_eps * min(max(iteration - 10, 0) / 10, 1.0)  # 0 for 1-10, ramped over 11-20
         valid = (1 - cut_b).flatten()  # a time-limit cut has no next action of its episode: left out
-        s, a, r = obs_b[:-1].reshape(T * n, -1), act_b[:-1].reshape(T * n, -1), rew_b.flatten()
+        # rewards times (1 - gamma): Q then has the scale of one step's reward, not of a return (~500 on HalfCheetah,
+        # which a few thousand Adam steps cannot reach); a positive scale leaves the attack's argmin as it is
+        s, a, r = obs_b[:-1].reshape(T * n, -1), act_b[:-1].reshape(T * n, -1), rew_b.flatten() * (1 - args.gamma)
         s_next, a_next, not_done = obs_b[1:].reshape(T * n, -1), act_b[1:].reshape(T * n, -1), 1 - terminal_b.flatten()
         losses = []
         for _ in range(args.update_epochs):
