@@ -259,9 +259,8 @@ class VictimEnv:
         self.obs_raw = torch.as_tensor(np.stack(obs), dtype=torch.float32)
         self.state, self.start = self.victim.zero_state(self.num_envs), torch.ones(self.num_envs)
         self.prev = None  # Phi_{t-1}, for the detector
-        self.victim_return, self.adv_return = np.zeros(self.num_envs), np.zeros(self.num_envs)
-        self.flagged, self.scored, self.length = np.zeros(self.num_envs), np.zeros(self.num_envs), np.zeros(
-            self.num_envs, dtype=int)
+        # per env, over its running episode: the victim's return, the adversary's, flagged and scored steps, length
+        self.victim_return, self.adv_return, self.flagged, self.scored, self.length = np.zeros((5, self.num_envs))
         return self.observe()
 
     def observe(self):
@@ -298,7 +297,7 @@ class VictimEnv:
             if terminated or truncated:
                 info["terminal_observation"] = self.victim.normalize(torch.as_tensor(obs, dtype=torch.float32)).numpy()
                 info["TimeLimit.truncated"] = bool(truncated and not terminated)
-                info["episode"] = {"r": float(self.adv_return[i]), "l": int(self.length[i]), "t": 0.0}
+                info["episode"] = {"r": float(self.adv_return[i]), "l": int(self.length[i]), "t": 0.0}  # for SB3
                 flag_rate = self.flagged[i] / self.scored[i] if self.scored[i] else None
                 self.finished.append((float(self.victim_return[i]), flag_rate))
                 self.victim_return[i] = self.adv_return[i] = self.flagged[i] = self.scored[i] = self.length[i] = 0
