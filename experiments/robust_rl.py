@@ -30,6 +30,8 @@ GRID = {
     "sa-rl_lr1e-3_mean": ["--kind", "sa-rl", "--learning-rate", "1e-3", "--victim-actions", "mean"],
     "sa-rl_lr3e-4_mean_2M": ["--kind", "sa-rl", "--learning-rate", "3e-4", "--victim-actions", "mean",
                              "--total-timesteps", "2000000"],
+    "sa-rl_lr3e-4_mean_2M_seed2": ["--kind", "sa-rl", "--learning-rate", "3e-4", "--victim-actions", "mean",
+                                   "--total-timesteps", "2000000", "--seed", "2"],
     "pa-ad_lr3e-4": ["--kind", "pa-ad", "--learning-rate", "3e-4"],
     "rs_e0.05_l0.3": ["--kind", "rs", "--rs-eps", "0.05", "--rs-lambda", "0.3"],
     "rs_e0.1_l1": ["--kind", "rs", "--rs-eps", "0.1", "--rs-lambda", "1"],
