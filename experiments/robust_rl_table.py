@@ -1,4 +1,5 @@
-"""results/tables/robust_rl.{md,json} from results/robust_rl/<victim>.json (eval.py --protocol robust-rl) and
+"""results/tables/robust_rl.{md,json} from results/robust_rl/<victim>.json (eval.py --protocol robust-rl; with
+<victim>_more.json: adversaries evaluated later with the protocol's settings, on the same episodes) and
 <victim>_paper.json (the paper's raw eps 0.15 at p 0.3): per model and seed, the natural return, each attack (RS,
 SA-RL: the minimum over the grid's final adversaries), the worst case and the attack that reached it, recall at the
 calibrated threshold per attack, the median agent per model beside the published HalfCheetah-v2 numbers.
@@ -17,6 +18,16 @@ MODELS = {  # model -> the victims' checkpoint names, seeds 1-3
     "TRIDENT without detector (nodetect)": [f"nodetect_seed{s}_1M" for s in (1, 2, 3)],
     "TRIDENT mixture": [f"trident_mixture_seed{s}_2M" for s in (1, 2, 3)],
 }
+# why a victim's row is not there yet (its file in results/checkpoints, or none)
+NOT_RUN = {
+    "grid": "not run yet: a victim's grid costs about 2 hours of this 2-core machine (10 adversaries of 8-30 min "
+            "each, then the evaluations); seed 1 of SB3 and of TRIDENT went first",
+    "no checkpoint": "no checkpoint to attack yet: the victim is to be trained (and committed, stripped)",
+}
+REASON = {**{v: "grid" for v in ["sb3_seed2_1M", "sb3_seed3_1M", "paper_trident_ppo_lstm_seed2_2M",
+                                 "paper_trident_ppo_lstm_seed3_2M", "nodetect_seed1_1M"]},
+          **{v: "no checkpoint" for v in ["nodetect_seed2_1M", "nodetect_seed3_1M", "trident_mixture_seed1_2M",
+                                          "trident_mixture_seed2_2M", "trident_mixture_seed3_2M"]}}
 COLUMNS = ["random", "critic", "pgd", "mad", "rs", "sa-rl", "pa-ad", "sa-rl detector-aware"]
 PUBLISHED = [  # HalfCheetah-v2 on MuJoCo 1.5, eps 0.15: ../shared/reference/robust_rl_protocol.md's sources
     ("vanilla PPO", 7116.7, -660.5, "ATLA_robust_RL README"),
@@ -40,6 +51,10 @@ def model_row(name):
     if not os.path.isfile(path):
         return None
     (entry,) = json.load(open(path))["checkpoints"]
+    more = os.path.join(OUT, f"{name}_more.json")  # adversaries evaluated later, on the same episodes
+    if os.path.isfile(more):
+        (extra,) = json.load(open(more))["checkpoints"]
+        entry["results"] += [r for r in extra["results"] if r["attack"] == "adversary"]
     natural = next(r for r in entry["results"] if r["attack"] == "none")
     cells = {}  # column -> the strongest row of that column (lowest mean return)
     for r in entry["results"]:
@@ -78,19 +93,23 @@ def main():
     for model, rows in models.items():
         for seed, row in zip((1, 2, 3), rows):
             if row is None:
-                missing = " | ".join("not run" for _ in COLUMNS)
-                lines.append(f"| {model} | {seed} | not run | {missing} | not run |")
+                reason = REASON.get(MODELS[model][seed - 1], "grid")
+                lines.append(f"| {model} | {seed} | not run ({reason}) | " + " | ".join("" for _ in COLUMNS) + " | |")
                 continue
-            cells = [fmt(row["attacks"].get(c, {}).get("mean")) for c in COLUMNS]
+            cells = [fmt(row["attacks"][c]["mean"]) if c in row["attacks"] else
+                     "n/a (no detector)" if c.endswith("detector-aware") and row["calibrated_threshold"] is None else ""
+                     for c in COLUMNS]
             lines.append(f"| {model} | {seed} | {fmt(row['natural'])} | " + " | ".join(cells)
                          + f" | **{fmt(row['worst_case'])}** ({row['worst_attack']}) |")
+    lines += ["", "not run (grid): " + NOT_RUN["grid"] + ". not run (no checkpoint): " + NOT_RUN["no checkpoint"]
+              + ". A cell left empty in a row that ran: that attack's adversary is not trained for that victim yet."]
     lines += ["", "Recall of the detector at its calibrated threshold (1% of clean calibration steps flagged), per "
               "attack:", "", "| model | seed | " + " | ".join(COLUMNS) + " |",
               "| --- | --- | " + " | ".join("---" for _ in COLUMNS) + " |"]
     for model, rows in models.items():
         for seed, row in zip((1, 2, 3), rows):
             if row is not None and row["calibrated_threshold"] is not None:
-                cells = [fmt(row["attacks"].get(c, {}).get("recall"), True) for c in COLUMNS]
+                cells = [fmt(row["attacks"][c]["recall"], True) if c in row["attacks"] else "" for c in COLUMNS]
                 lines.append(f"| {model} | {seed} | " + " | ".join(cells) + " |")
     lines += ["", "The median agent (by worst case) of each model, beside the published numbers (HalfCheetah-v2 on "
               "MuJoCo 1.5, their own suites and grids: not directly comparable):", "",
@@ -121,7 +140,8 @@ def main():
     with open(f"{TABLE}.md", "w") as f:
         f.write("\n".join(lines) + "\n")
     with open(f"{TABLE}.json", "w") as f:
-        json.dump({"models": models, "median": medians, "published_v2": PUBLISHED, "columns": COLUMNS}, f, indent=1)
+        json.dump({"models": models, "median": medians, "published_v2": PUBLISHED, "columns": COLUMNS,
+                   "not_run": {v: NOT_RUN[r] for v, r in REASON.items()}}, f, indent=1)
     print("\n".join(lines))
     print(f"\nwrote {TABLE}.md and {TABLE}.json")
 
