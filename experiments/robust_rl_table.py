@@ -27,8 +27,9 @@ NOT_RUN = {
 }
 REASON = {**{v: "grid" for v in ["sb3_seed2_1M", "sb3_seed3_1M", "paper_trident_ppo_lstm_seed2_2M",
                                  "paper_trident_ppo_lstm_seed3_2M", "nodetect_seed1_1M"]},
-          **{v: "no checkpoint" for v in ["nodetect_seed2_1M", "nodetect_seed3_1M", "trident_mixture_seed2_2M", "trident_mixture_seed3_2M",
-                                          "paper_ff_ablation_seed2_2M", "paper_ff_ablation_seed3_2M"]},
+          **{v: "no checkpoint" for v in ["nodetect_seed2_1M", "nodetect_seed3_1M", "trident_mixture_seed2_2M",
+                                          "trident_mixture_seed3_2M", "paper_ff_ablation_seed2_2M",
+                                          "paper_ff_ablation_seed3_2M"]},
           "paper_ff_ablation_seed1_2M": "grid", "trident_mixture_seed1_2M": "grid"}
 COLUMNS = ["random", "critic", "pgd", "mad", "rs", "sa-rl", "pa-ad", "sa-rl detector-aware"]
 PUBLISHED = [  # HalfCheetah-v2 on MuJoCo 1.5, eps 0.15: ../shared/reference/robust_rl_protocol.md's sources
