@@ -370,23 +370,9 @@ def save(path, args, info, threshold, state_dict, out_dim, curve, global_step, r
         "out_dim": out_dim, "hidden": args.hidden, "state_dict": {k: v.detach().cpu() for k, v in state_dict.items()},
         "curve": curve, "global_step": int(global_step), "resume": resume,
         "versions": plumbing.versions(stable_baselines3=str(stable_baselines3.__version__)),
-        "adversary_py": source_version(),
+        "adversary_py": plumbing.source_version(__file__),
     }, path)
 
-
-def source_version():
-    """This file's sha256 and the repository's commit: which adversary.py trained a checkpoint."""
-    import subprocess
-
-    with open(os.path.abspath(__file__), "rb") as f:
-        sha256 = hashlib.sha256(f.read()).hexdigest()
-    try:
-        out = subprocess.run(["git", "-C", os.path.dirname(os.path.abspath(__file__)), "rev-parse", "HEAD"],
-                             capture_output=True, text=True, timeout=10)
-        commit = out.stdout.strip() if out.returncode == 0 else None
-    except (OSError, subprocess.SubprocessError):
-        commit = None
-    return {"sha256": sha256, "commit": commit}
 
 
 def train_ppo(args, victim, info, threshold, run_dir, checkpoint_path, resumed):

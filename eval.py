@@ -735,22 +735,6 @@ def print_tables(report):
                       f"{fmt(d['mean_detection_delay'])} | {d['missed_attack_runs']}/{d['attack_runs']} |")
 
 
-def version():
-    """What made the numbers: this file's sha256 and the repository's commit (None outside a git checkout)."""
-    import hashlib
-    import subprocess
-
-    here = os.path.dirname(os.path.abspath(__file__))
-    with open(os.path.abspath(__file__), "rb") as f:
-        sha = hashlib.sha256(f.read()).hexdigest()
-    try:
-        out = subprocess.run(["git", "-C", here, "rev-parse", "HEAD"], capture_output=True, text=True, timeout=10)
-        commit = out.stdout.strip() if out.returncode == 0 else None
-    except (OSError, subprocess.SubprocessError):
-        commit = None
-    return {"sha256": sha, "commit": commit}
-
-
 def check(args):
     """Bad flags: one line and exit 2, before any checkpoint is read."""
     if not args.checkpoints:
@@ -812,7 +796,7 @@ def main(args):
     for path, agent, _ in loaded:
         if args.correct != "none" and not (hasattr(agent, "detect") and hasattr(agent, "predictor")):
             fail(f"--correct {args.correct}: {path} has no detector that predicts the observation to repair with")
-    report = {"eval_args": asdict(args), "eval_py": version(), "checkpoints": []}
+    report = {"eval_args": asdict(args), "eval_py": plumbing.source_version(__file__), "checkpoints": []}
     noise_std_at = lambda eps: args.noise_std if args.noise_std is not None else eps / 2  # noqa: E731
     most_blocks = math.ceil(max(args.episodes, args.calibration_episodes) / args.block_size)
     pool = make_pool(min(args.workers, most_blocks))  # no idle processes to start for a few episodes
@@ -902,7 +886,13 @@ def parse_args(argv=None):
         if any(a == gone or a.startswith(f"{gone}=") for a in argv):
             fail(f"{gone} is gone: episodes run in blocks of --block-size lanes, on --workers processes of one "
                  "thread each")
-    return plumbing.parse_args(Args, argv)
+    args = plumbing.parse_args(Args, argv)
+    replaced = [f for f in ("--eps", "--p-attack", "--attack-space", "--episodes", "--attack")
+                if any(a == f or a.startswith(f"{f}=") for a in argv)]
+    if args.protocol and replaced:
+        fail(f"--protocol {args.protocol} sets {', '.join(replaced)} itself: leave "
+             f"{'it' if len(replaced) == 1 else 'them'} out")
+    return args
 
 
 if __name__ == "__main__":

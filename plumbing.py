@@ -194,6 +194,23 @@ def stop_if_not_finite(loss, iteration, **parts):
         sys.exit(1)
 
 
+def source_version(path):
+    """What made a file of numbers: the sha256 of the script at path and the repository's commit (None outside a git
+    checkout)."""
+    import hashlib
+    import subprocess
+
+    with open(os.path.abspath(path), "rb") as f:
+        sha256 = hashlib.sha256(f.read()).hexdigest()
+    try:
+        out = subprocess.run(["git", "-C", os.path.dirname(os.path.abspath(path)), "rev-parse", "HEAD"],
+                             capture_output=True, text=True, timeout=10)
+        commit = out.stdout.strip() if out.returncode == 0 else None
+    except (OSError, subprocess.SubprocessError):
+        commit = None
+    return {"sha256": sha256, "commit": commit}
+
+
 # ---- checkpoints: tensors and plain values only, so torch.load(..., weights_only=True) reads them ----
 def versions(**more):
     import mujoco
@@ -269,8 +286,8 @@ def load_agent(path, algo, Agent):
     """Rebuild a TRIDENT-family Agent from its checkpoint. Returns (agent in eval mode, checkpoint)."""
     checkpoint = load_checkpoint(path, algo)
     clip_obs = checkpoint.get("clip_obs", 10.0)  # checkpoints from before clip_obs was saved used 10
-    agent = Agent(checkpoint["obs_dim"], checkpoint["act_dim"], checkpoint["hidden"], checkpoint["args"]["log_std_init"],
-                  clip_obs)
+    log_std_init = checkpoint["args"]["log_std_init"]
+    agent = Agent(checkpoint["obs_dim"], checkpoint["act_dim"], checkpoint["hidden"], log_std_init, clip_obs)
     agent.load_state_dict(checkpoint["state_dict"])
     return agent.eval(), checkpoint
 

@@ -85,9 +85,10 @@ def test_the_plain_layers_eval_runs_are_sb3s_policy_mean(tiny_adversaries):
     from stable_baselines3.common.policies import ActorCriticPolicy
 
     checkpoint = torch.load(tiny_adversaries["sa-rl"], weights_only=True)
-    space = lambda n, bound: __import__("gymnasium").spaces.Box(-bound, bound, (n,), np.float32)  # noqa: E731
-    policy = ActorCriticPolicy(space(17, np.inf), space(17, 1.0), lambda _: 0.0, net_arch=dict(pi=[64, 64], vf=[64, 64]),
-                               activation_fn=torch.nn.Tanh)
+    from gymnasium.spaces import Box
+
+    policy = ActorCriticPolicy(Box(-np.inf, np.inf, (17,), np.float32), Box(-1.0, 1.0, (17,), np.float32),
+                               lambda _: 0.0, net_arch=dict(pi=[64, 64], vf=[64, 64]), activation_fn=torch.nn.Tanh)
     policy.load_state_dict(checkpoint["state_dict"])
     obs = torch.randn(8, 17)
     with torch.no_grad():
@@ -146,6 +147,13 @@ def test_a_damaged_or_foreign_adversary_is_refused_in_one_line(tiny_checkpoints,
         code, _, err = run_eval_in_process([victim, "--attack", "adversary", "--adversary", str(tmp_path / name),
                                             "--episodes", "1", "--max-steps", "2"], capsys)
         assert code == 2 and message in err and len(err.strip().splitlines()) == 1, (name, err)
+
+
+def test_the_protocol_refuses_the_flags_it_sets(capsys):
+    with pytest.raises(SystemExit) as e:
+        eval_py.parse_args(["a.pt", "--protocol", "robust-rl", "--eps", "0.3", "--episodes", "5"])
+    err = capsys.readouterr().err
+    assert e.value.code == 2 and "sets --eps, --episodes itself" in err and len(err.strip().splitlines()) == 1
 
 
 @pytest.mark.parametrize("flags, message", [
