@@ -63,7 +63,7 @@ class Args:
     adversary: List[str] = field(default_factory=list)
     """learned attacks (adversary.py's checkpoints: sa-rl, pa-ad, rs), one row each under --attack adversary"""
     protocol: Optional[Literal["robust-rl"]] = None
-    """robust-rl: the field's protocol, in place of --eps, --p-attack, --attack-space, --episodes and --attack: eps
+    """robust-rl: the field's protocol, which sets --eps, --p-attack, --attack-space, --episodes and --attack: eps
     0.15 normalized, every step, 50 episodes, attacks none, random, critic, pgd, mad and each --adversary; reports
     the worst case over the attacks (and, for a detector, recall at the calibrated threshold per attack)"""
     episodes: int = 200
