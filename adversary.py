@@ -374,7 +374,6 @@ def save(path, args, info, threshold, state_dict, out_dim, curve, global_step, r
     }, path)
 
 
-
 def train_ppo(args, victim, info, threshold, run_dir, checkpoint_path, resumed):
     """sa-rl and pa-ad: Stable-Baselines3's PPO on the victim env (rewards scaled by VecNormalize, observations not)."""
     from stable_baselines3 import PPO
