@@ -90,20 +90,14 @@ class Args:
 
 
 def check_args(args):
+    """plumbing's ranges (rs_eps, rs_lambda and rs_iterations among them, the rollout's minibatches and length), and
+    the calibration's."""
     if not args.victim:
         plumbing.fail("--victim is required: the checkpoint to attack")
     plumbing.check_args(args)
-    for name in ("rs_eps", "rs_lambda", "calibration_fpr"):
-        if not (np.isfinite(getattr(args, name)) and getattr(args, name) >= 0):
-            plumbing.fail(f"--{name.replace('_', '-')} must be a finite number >= 0, got {getattr(args, name)}")
-    if args.rs_iterations < 1 or args.calibration_episodes < 0:
-        plumbing.fail("--rs-iterations must be >= 1 and --calibration-episodes >= 0")
-    if (args.num_envs * args.num_steps) % args.num_minibatches:
-        plumbing.fail(f"--num-minibatches {args.num_minibatches} must divide the {args.num_envs * args.num_steps} "
-                      "steps of a rollout")
-    if args.kind != "rs" and args.total_timesteps < args.num_envs * args.num_steps:
-        plumbing.fail(f"--total-timesteps {args.total_timesteps} is less than one rollout "
-                      f"({args.num_envs * args.num_steps})")
+    if not 0 < args.calibration_fpr < 1 or args.calibration_episodes < 0:
+        plumbing.fail(f"--calibration-fpr must be in (0, 1) and --calibration-episodes >= 0, got "
+                      f"{args.calibration_fpr} and {args.calibration_episodes}")
 
 
 def load_victim(path):
@@ -118,9 +112,11 @@ def load_victim(path):
     return victim.eval(), info
 
 
-def unit(victim):
-    """One running-normalized unit per dimension, in raw units: an eps ball in normalized space is eps * unit."""
-    return torch.sqrt(victim.obs_var + 1e-8)
+def normalized_ball(victim, eps):
+    """The eps ball in the victim's running-normalized units, as a radius per raw dimension (eval.py's)."""
+    import eval as eval_py
+
+    return eval_py.attack_scale(victim, eps, None, "normalized")[0]
 
 
 def victim_mean_action(victim, obs_raw, state, start):
@@ -214,9 +210,9 @@ class LearnedAttack:
         return pa_ad_delta(victim, obs_raw, state, start, radius, action, start_noise)
 
 
-def load_adversary(path, env_id=None, obs_dim=None, act_dim=None):
-    """(LearnedAttack, checkpoint) of an adversary.pt, read as data; one line and exit 2 on a damaged file or one
-    trained for another env or observation size."""
+def load_adversary(path, victims=()):
+    """(LearnedAttack, checkpoint) of an adversary.pt, read once as data; one line and exit 2 on a damaged file or
+    one trained for another env or observation size than any of victims, each (env_id, obs_dim, act_dim)."""
     try:
         checkpoint = torch.load(path, map_location="cpu", weights_only=True)
     except Exception as e:
@@ -224,11 +220,12 @@ def load_adversary(path, env_id=None, obs_dim=None, act_dim=None):
     if not isinstance(checkpoint, dict) or checkpoint.get("algo") != ALGO or checkpoint.get("kind") not in KINDS:
         plumbing.fail(f"--adversary {path}: not an adversary checkpoint (adversary.py writes them)")
     trained_for = checkpoint.get("victim", {})
-    if env_id is not None and trained_for.get("env_id") != env_id:
-        plumbing.fail(f"--adversary {path}: trained against a {trained_for.get('env_id')} victim, not {env_id}")
-    if obs_dim is not None and (checkpoint.get("obs_dim") != obs_dim or trained_for.get("act_dim") != act_dim):
-        plumbing.fail(f"--adversary {path}: made for {checkpoint.get('obs_dim')} observation and "
-                      f"{trained_for.get('act_dim')} action dims, the victim has {obs_dim} and {act_dim}")
+    for env_id, obs_dim, act_dim in victims:
+        if trained_for.get("env_id") != env_id:
+            plumbing.fail(f"--adversary {path}: trained against a {trained_for.get('env_id')} victim, not {env_id}")
+        if checkpoint.get("obs_dim") != obs_dim or trained_for.get("act_dim") != act_dim:
+            plumbing.fail(f"--adversary {path}: made for {checkpoint.get('obs_dim')} observation and "
+                          f"{trained_for.get('act_dim')} action dims, the victim has {obs_dim} and {act_dim}")
     try:
         attack = LearnedAttack(checkpoint)
     except (KeyError, RuntimeError, TypeError, ValueError) as e:
@@ -381,8 +378,9 @@ def train_ppo(args, victim, info, threshold, run_dir, checkpoint_path, resumed):
     from stable_baselines3.common.logger import configure
     from stable_baselines3.common.vec_env import VecNormalize
 
-    victim_env = VictimEnv(victim, info["env_id"], args.num_envs, args.kind, args.eps * unit(victim), args.kappa,
-                           threshold, args.seed + (resumed["global_step"] if resumed else 0), args.victim_actions)
+    victim_env = VictimEnv(victim, info["env_id"], args.num_envs, args.kind, normalized_ball(victim, args.eps),
+                           args.kappa, threshold, args.seed + (resumed["global_step"] if resumed else 0),
+                           args.victim_actions)
     envs = VecNormalize(sb3_vec_env(victim_env), norm_obs=False, norm_reward=True, gamma=args.gamma)
     batch = args.num_envs * args.num_steps
     model = PPO("MlpPolicy", envs, learning_rate=args.learning_rate, n_steps=args.num_steps,

@@ -787,10 +787,8 @@ def main(args):
     if args.adversary and "adversary" in args.attack:
         import adversary
 
-        for _, agent, checkpoint in loaded:  # each adversary must fit each checkpoint's env and dims
-            for p in args.adversary:
-                adversary.load_adversary(p, checkpoint["env_id"], agent.obs_dim, agent.act_dim)
-        adversaries = [(p, *adversary.load_adversary(p)) for p in args.adversary]
+        victims = [(checkpoint["env_id"], agent.obs_dim, agent.act_dim) for _, agent, checkpoint in loaded]
+        adversaries = [(p, *adversary.load_adversary(p, victims)) for p in args.adversary]  # each fits every victim
     if args.video:
         check_rendering(loaded[0][2]["env_id"])
     for path, agent, _ in loaded:

@@ -42,9 +42,10 @@ def parse_args(Args, argv=None):
 
 # Every flag a script may have, with its range; check_args checks those the script's Args has.
 AT_LEAST_ONE = ("num_envs", "num_steps", "seq_len", "num_minibatches", "update_epochs", "hidden", "threads",
-                "attack_steps")
+                "attack_steps", "rs_iterations")
 POSITIVE = ("learning_rate", "max_grad_norm", "clip_coef")
-NON_NEGATIVE = ("eps", "ent_coef", "vf_coef", "lambda_d", "pred_coef", "focal_gamma", "kappa", "noise_std")
+NON_NEGATIVE = ("eps", "ent_coef", "vf_coef", "lambda_d", "pred_coef", "focal_gamma", "kappa", "noise_std", "rs_eps",
+                "rs_lambda")
 UNIT_INTERVAL = ("p_attack", "noise_prob", "gamma", "gae_lambda", "focal_alpha")
 
 

@@ -55,7 +55,7 @@ def test_each_protocol_attack_stays_in_the_normalized_eps_ball(kind, tiny_checkp
 
 def test_the_adversarys_reward_is_minus_the_victims(tiny_checkpoints):
     victim, _, _, _ = victim_and_state(tiny_checkpoints["trident_ppo_lstm"])
-    radius = 0.15 * adversary.unit(victim)
+    radius = adversary.normalized_ball(victim, 0.15)
     for kappa in (0.0, 2.0):  # and kappa less per flagged step
         env = adversary.VictimEnv(victim, "HalfCheetah-v5", 2, "sa-rl", radius, kappa, threshold=-1e9, seed=0)
         env.reset()
@@ -162,6 +162,8 @@ def test_the_protocol_refuses_the_flags_it_sets(capsys):
     (["--victim", "{sb3}", "--kappa", "1"], "has no detector"),
     (["--victim", "{trident}", "--eps", "-1"], "--eps must be a finite number >= 0"),
     (["--victim", "{trident}", "--num-minibatches", "3"], "--num-minibatches 3 must divide"),
+    (["--victim", "{trident}", "--calibration-fpr", "1.5"], "--calibration-fpr must be in (0, 1)"),
+    (["--victim", "{trident}", "--rs-lambda", "nan"], "--rs-lambda must be a finite number >= 0"),
 ])
 def test_bad_adversary_flags_are_refused_in_one_line(flags, message, tiny_checkpoints, tmp_path, capsys,
                                                      monkeypatch):
