@@ -44,7 +44,7 @@ import plumbing
 
 # algo recorded in a checkpoint -> the script that defines its Agent and load_agent
 SCRIPTS = {name: name for name in ("trident_ppo_lstm", "ff_ablation", "nodetect_ablation", "sb3_baseline",
-                                    "trident_mixture")}
+                                    "trident_mixture", "trident_atla")}
 ATTACKS = ("fgsm", "pgd", "critic", "mad", "random", "gaussian", "adaptive", "adaptive-mad", "adversary", "none")
 ROBUST_RL = dict(eps=[0.15], p_attack=1.0, attack_space="normalized", episodes=50,  # the robust-RL protocol
                  attack=["none", "random", "critic", "pgd", "mad"])

@@ -42,11 +42,12 @@ def parse_args(Args, argv=None):
 
 # Every flag a script may have, with its range; check_args checks those the script's Args has.
 AT_LEAST_ONE = ("num_envs", "num_steps", "seq_len", "num_minibatches", "update_epochs", "hidden", "threads",
-                "attack_steps", "rs_iterations")
-POSITIVE = ("learning_rate", "max_grad_norm", "clip_coef")
+                "attack_steps", "rs_iterations", "agent_iterations", "adv_hidden", "adv_update_epochs",
+                "adv_num_minibatches")
+POSITIVE = ("learning_rate", "max_grad_norm", "clip_coef", "adv_learning_rate")
 NON_NEGATIVE = ("eps", "ent_coef", "vf_coef", "lambda_d", "pred_coef", "focal_gamma", "kappa", "noise_std", "rs_eps",
-                "rs_lambda")
-UNIT_INTERVAL = ("p_attack", "noise_prob", "gamma", "gae_lambda", "focal_alpha")
+                "rs_lambda", "adversary_iterations")
+UNIT_INTERVAL = ("p_attack", "noise_prob", "gamma", "gae_lambda", "focal_alpha", "adv_share", "eps_warmup")
 
 
 def check_args(args):
@@ -62,8 +63,9 @@ def check_args(args):
     for name in UNIT_INTERVAL:
         if name in has and not 0.0 <= has[name] <= 1.0:
             fail(f"--{name.replace('_', '-')} must be in [0, 1], got {has[name]}")
-    if not math.isfinite(has.get("log_std_init", 0.0)):
-        fail(f"--log-std-init must be finite, got {has['log_std_init']}")
+    for name in ("log_std_init", "adv_log_std_init"):
+        if not math.isfinite(has.get(name, 0.0)):
+            fail(f"--{name.replace('_', '-')} must be finite, got {has[name]}")
     if has.get("target_kl") is not None and not 0 < has["target_kl"] < math.inf:
         fail(f"--target-kl must be a finite number > 0, got {has['target_kl']}")
     if has.get("checkpoint_every", 0) < 0:
@@ -85,6 +87,8 @@ def check_args(args):
                  "(num_envs * num_steps / seq_len)")
     elif batch % args.num_minibatches != 0:  # minibatches of single steps
         fail(f"--num-minibatches {args.num_minibatches} must divide the batch of {batch} steps (num_envs * num_steps)")
+    if "adv_num_minibatches" in has and batch % args.adv_num_minibatches != 0:  # the adversary's: single steps
+        fail(f"--adv-num-minibatches {args.adv_num_minibatches} must divide the batch of {batch} steps")
     if args.total_timesteps < batch:
         fail(f"--total-timesteps {args.total_timesteps} is less than one rollout ({batch})")
 

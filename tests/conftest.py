@@ -27,6 +27,9 @@ TINY_FLAGS = {  # the smallest run of each script that trains and writes a check
                     "--total-timesteps", "512"],
     "trident_mixture": ["--num-envs", "2", "--num-steps", "64", "--seq-len", "16", "--num-minibatches", "2",
                         "--update-epochs", "1", "--total-timesteps", "512"],
+    "trident_atla": ["--num-envs", "2", "--num-steps", "64", "--seq-len", "16", "--num-minibatches", "2",
+                     "--update-epochs", "1", "--total-timesteps", "512", "--agent-iterations", "1",
+                     "--adv-update-epochs", "1"],  # agent, adversary, agent, adversary
     "sb3_baseline": ["--total-timesteps", "1024", "--no-progress"],
 }
 

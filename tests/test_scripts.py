@@ -11,7 +11,7 @@ import torch
 from conftest import TINY_FLAGS, parse_and_check, run_eval_in_process, script
 
 TRIDENT_FAMILY = ["trident_ppo_lstm", "nodetect_ablation", "ff_ablation"]
-SCRIPTS = TRIDENT_FAMILY + ["trident_mixture", "sb3_baseline"]
+SCRIPTS = TRIDENT_FAMILY + ["trident_mixture", "trident_atla", "sb3_baseline"]
 OBS_DIM, ACT_DIM, NUM_ENVS, EPS = 17, 6, 8, 0.15
 
 
@@ -61,7 +61,7 @@ def test_a_tiny_run_writes_a_checkpoint_that_eval_evaluates(name, tiny_runs, tmp
         expected = ("accel: using the C rollout step and the fused unroll, checked equal to the script's code on "
                     "this agent (--accel off: never)") if shutil.which("gcc") else "cannot be built"
         assert len(accel_lines) == 1 and expected in accel_lines[0], accel_lines
-    elif name == "trident_mixture":  # its rollout step is its own: the fused unroll at most
+    elif name in ("trident_mixture", "trident_atla"):  # their rollout step is their own: the fused unroll at most
         assert accel_lines == ["accel: using the fused unroll, checked equal to the script's on this agent (--accel "
                                "off: never)"]
     else:
@@ -72,7 +72,7 @@ def test_a_tiny_run_writes_a_checkpoint_that_eval_evaluates(name, tiny_runs, tmp
     assert code == 0, err
     (entry,) = json.loads(out.read_text())["checkpoints"]
     assert entry["algo"] == name and [r["lengths"] for r in entry["results"]] == [[50], [50]]
-    has_detector = name in ("trident_ppo_lstm", "ff_ablation", "trident_mixture")
+    has_detector = name in ("trident_ppo_lstm", "ff_ablation", "trident_mixture", "trident_atla")
     assert all((r["detection"] is not None) == has_detector for r in entry["results"])
     assert (entry["calibrated_threshold"] is not None) == has_detector
     if has_detector:
@@ -143,7 +143,7 @@ def test_the_copies_share_the_plumbing_and_keep_the_main_scripts_gae_and_bootstr
             assert inspect.getsource(getattr(module, function)) == inspect.getsource(getattr(main, function))
 
 
-@pytest.mark.parametrize("name", TRIDENT_FAMILY + ["trident_mixture"])
+@pytest.mark.parametrize("name", TRIDENT_FAMILY + ["trident_mixture", "trident_atla"])
 def test_eps_out_of_range_is_refused_on_the_command_line(name, tmp_path):
     result = subprocess.run([sys.executable, script(f"{name}.py"), "--eps", "inf"], cwd=tmp_path, capture_output=True,
                             text=True, timeout=120)
