@@ -18,7 +18,9 @@ MODELS = {  # model -> the victims' checkpoint names, seeds 1-3
     "TRIDENT without detector (nodetect)": [f"nodetect_seed{s}_1M" for s in (1, 2, 3)],
     "TRIDENT mixture": [f"trident_mixture_seed{s}_2M" for s in (1, 2, 3)],
     "TRIDENT without LSTM (ff_ablation)": [f"paper_ff_ablation_seed{s}_2M" for s in (1, 2, 3)],
+    "TRIDENT vs a learned adversary (trident_atla)": [f"trident_atla_seed{s}_3M" for s in (1, 2, 3)],
 }
+RECURRENCE = ("TRIDENT (default)", "TRIDENT without LSTM (ff_ablation)")  # the paper's Table 2 question, here
 # why a victim's row is not there yet (its file in results/checkpoints, or none)
 NOT_RUN = {
     "grid": "not run yet: a victim's grid costs about 2 hours of this 2-core machine (10 adversaries of 8-30 min "
@@ -29,7 +31,8 @@ REASON = {**{v: "grid" for v in ["sb3_seed2_1M", "sb3_seed3_1M", "paper_trident_
                                  "paper_trident_ppo_lstm_seed3_2M", "nodetect_seed1_1M"]},
           **{v: "no checkpoint" for v in ["nodetect_seed2_1M", "nodetect_seed3_1M", "trident_mixture_seed2_2M",
                                           "trident_mixture_seed3_2M", "paper_ff_ablation_seed2_2M",
-                                          "paper_ff_ablation_seed3_2M"]},
+                                          "paper_ff_ablation_seed3_2M",
+                                          *[f"trident_atla_seed{s}_3M" for s in (1, 2, 3)]]},
           "paper_ff_ablation_seed1_2M": "grid", "trident_mixture_seed1_2M": "grid"}
 COLUMNS = ["random", "critic", "pgd", "mad", "rs", "sa-rl", "pa-ad", "sa-rl detector-aware"]
 PUBLISHED = [  # HalfCheetah-v2 on MuJoCo 1.5, eps 0.15: ../shared/reference/robust_rl_protocol.md's sources
@@ -65,18 +68,31 @@ def model_row(name):
         if col != "none" and (col not in cells or r["mean"] < cells[col]["mean"]):
             cells[col] = r
     recall = lambda r: ((r["detection"] or {}).get("calibrated") or {}).get("recall")  # noqa: E731
+    learned = sum(r["attack"] == "adversary" for r in entry["results"])
     attacks = {col: {"mean": r["mean"], "std": r["std"], "recall": recall(r),
                      "adversary": r["adversary"] and os.path.basename(r["adversary"]["path"]),
                      "configs": sum(column(x) == col for x in entry["results"])} for col, r in cells.items()}
     worst = min(attacks, key=lambda c: attacks[c]["mean"])
     row = {"victim": name, "path": entry["path"], "natural": natural["mean"], "natural_std": natural["std"],
-           "episodes": natural["episodes"], "attacks": attacks, "worst_case": attacks[worst]["mean"],
+           "episodes": natural["episodes"], "attacks": attacks, "learned_adversaries": learned,
+           "worst_case": attacks[worst]["mean"],
            "worst_attack": worst, "calibrated_threshold": entry["calibrated_threshold"], "paper_setting": None}
     paper = os.path.join(OUT, f"{name}_paper.json")
     if os.path.isfile(paper):
         (p,) = json.load(open(paper))["checkpoints"]
         row["paper_setting"] = {r["attack"]: {"mean": r["mean"], "recall": recall(r)} for r in p["results"]}
     return row
+
+
+def welch(models, a, b):
+    """Welch's t-test on the per-seed worst cases of models a and b, or None with fewer than 2 seeds of either."""
+    from scipy import stats
+
+    x, y = ([r["worst_case"] for r in models[m] if r is not None] for m in (a, b))
+    if len(x) < 2 or len(y) < 2:
+        return {"models": [a, b], "worst_cases": [x, y], "p": None, "t": None}
+    t, p = stats.ttest_ind(x, y, equal_var=False)
+    return {"models": [a, b], "worst_cases": [x, y], "t": float(t), "p": float(p)}
 
 
 def fmt(x, pct=False):
@@ -91,21 +107,24 @@ def main():
              "HalfCheetah-v5, eps 0.15 in each victim's running-normalized units, every step attacked, the victim's "
              "mean action, 50 episodes (`eval.py --protocol robust-rl`); RS and SA-RL: the lowest mean return over "
              "the grid's final adversaries (`experiments/robust_rl.py`). \"not run\": no evaluation yet.", "",
-             "| model | seed | natural | " + " | ".join(COLUMNS) + " | worst case (attack) |",
-             "| --- | --- | --- | " + " | ".join("---" for _ in COLUMNS) + " | --- |"]
+             "| model | seed | natural | " + " | ".join(COLUMNS) + " | worst case (attack) | learned adversaries |",
+             "| --- | --- | --- | " + " | ".join("---" for _ in COLUMNS) + " | --- | --- |"]
     for model, rows in models.items():
         for seed, row in zip((1, 2, 3), rows):
             if row is None:
                 reason = REASON.get(MODELS[model][seed - 1], "grid")
-                lines.append(f"| {model} | {seed} | not run ({reason}) | " + " | ".join("" for _ in COLUMNS) + " | |")
+                lines.append(f"| {model} | {seed} | not run ({reason}) | " + " | ".join("" for _ in COLUMNS) + " | | |")
                 continue
             cells = [fmt(row["attacks"][c]["mean"]) if c in row["attacks"] else
                      "n/a (no detector)" if c.endswith("detector-aware") and row["calibrated_threshold"] is None else ""
                      for c in COLUMNS]
             lines.append(f"| {model} | {seed} | {fmt(row['natural'])} | " + " | ".join(cells)
-                         + f" | **{fmt(row['worst_case'])}** ({row['worst_attack']}) |")
+                         + f" | **{fmt(row['worst_case'])}** ({row['worst_attack']}) | {row['learned_adversaries']} |")
     lines += ["", "not run (grid): " + NOT_RUN["grid"] + ". not run (no checkpoint): " + NOT_RUN["no checkpoint"]
-              + ". A cell left empty in a row that ran: that attack's adversary is not trained for that victim yet."]
+              + ". A cell left empty in a row that ran: that attack's adversary is not trained for that victim yet; "
+              "\"learned adversaries\" counts the RS, SA-RL and PA-AD adversaries a row's minima are over (the full "
+              "grid: 4 SA-RL, PA-AD and 3 RS, and the detector-aware SA-RL for a victim with a detector; seed 1 of "
+              "TRIDENT also has two 2M-step SA-RL ones)."]
     lines += ["", "Recall of the detector at its calibrated threshold (1% of clean calibration steps flagged), per "
               "attack:", "", "| model | seed | " + " | ".join(COLUMNS) + " |",
               "| --- | --- | " + " | ".join("---" for _ in COLUMNS) + " |"]
@@ -130,6 +149,12 @@ def main():
                      f"({median['worst_attack']}) | {len(done)} of 3 | results/robust_rl/{median['victim']}.json |")
     for method, natural, worst, source in PUBLISHED:
         lines.append(f"| {method} (v2) | {natural:g} | {worst:g} | | {source} |")
+    test = welch(models, *RECURRENCE)
+    lines += ["", f"Recurrence (the paper's Table 2 question) under this protocol: {RECURRENCE[0]} against "
+              f"{RECURRENCE[1]}, per-seed worst cases {[round(x) for x in test['worst_cases'][0]]} against "
+              f"{[round(x) for x in test['worst_cases'][1]]}: " +
+              (f"Welch t = {test['t']:.2f}, p = {test['p']:.3f}." if test["p"] is not None else
+               "Welch's test needs at least 2 seeds of each.")]
     lines += ["", "The paper's own setting on the same models: raw eps 0.15 at p 0.3 (`--attack-space raw "
               "--p-attack 0.3`), 50 episodes:", "", "| model | seed | clean | fgsm | random | critic | pgd | mad |",
               "| --- | --- | --- | --- | --- | --- | --- | --- |"]
@@ -144,6 +169,7 @@ def main():
         f.write("\n".join(lines) + "\n")
     with open(f"{TABLE}.json", "w") as f:
         json.dump({"models": models, "median": medians, "published_v2": PUBLISHED, "columns": COLUMNS,
+                   "recurrence": test,
                    "not_run": {v: NOT_RUN[r] for v, r in REASON.items()}}, f, indent=1)
     print("\n".join(lines))
     print(f"\nwrote {TABLE}.md and {TABLE}.json")

@@ -126,9 +126,26 @@ def test_a_tiny_adversary_round_trips_through_eval_and_the_protocol_is_determini
     robust_rl_table.main()
     table = json.loads((tmp_path / "table.json").read_text())
     (row, *missing) = table["models"]["TRIDENT (default)"]
-    assert row["worst_case"] == summary["worst_case"] and missing == [None, None]
+    assert row["worst_case"] == summary["worst_case"] and missing == [None, None] and row["learned_adversaries"] == 3
+    assert table["recurrence"]["p"] is None  # one seed of TRIDENT, none of the feed-forward ablation
     assert set(row["attacks"]) == {"random", "critic", "pgd", "mad", "sa-rl detector-aware", "pa-ad", "rs"}
     assert "not run" in (tmp_path / "table.md").read_text()
+
+
+def test_the_recurrence_test_is_welchs_on_the_per_seed_worst_cases():
+    sys.path.insert(0, os.path.join(os.path.dirname(script("eval.py")), "experiments"))
+    import robust_rl_table
+
+    lstm, ff = [1.0, 3.0, None], [10.0, 14.0, 12.0]
+    models = {"a": [None if x is None else {"worst_case": x} for x in lstm], "b": [{"worst_case": x} for x in ff]}
+    test = robust_rl_table.welch(models, "a", "b")
+    se = np.sqrt(np.var([1, 3], ddof=1) / 2 + np.var(ff, ddof=1) / 3)
+    assert test["worst_cases"] == [[1.0, 3.0], ff] and np.isclose(test["t"], (2.0 - 12.0) / se)
+    df = se**4 / ((np.var([1, 3], ddof=1) / 2) ** 2 / 1 + (np.var(ff, ddof=1) / 3) ** 2 / 2)  # Welch-Satterthwaite
+    from scipy import stats
+
+    assert np.isclose(test["p"], 2 * stats.t.sf(abs(test["t"]), df))
+    assert robust_rl_table.welch({"a": models["a"][:1], "b": models["b"]}, "a", "b")["p"] is None
 
 
 def test_a_damaged_or_foreign_adversary_is_refused_in_one_line(tiny_checkpoints, tiny_adversaries, tmp_path, capsys):
