@@ -6,8 +6,10 @@ calibrated threshold per attack, the median agent per model beside the published
 
     python experiments/robust_rl.py table
 """
+import glob
 import json
 import os
+import re
 
 ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 OUT = os.path.join(ROOT, "results", "robust_rl")
@@ -76,12 +78,32 @@ def model_row(name):
     row = {"victim": name, "path": entry["path"], "natural": natural["mean"], "natural_std": natural["std"],
            "episodes": natural["episodes"], "attacks": attacks, "learned_adversaries": learned,
            "worst_case": attacks[worst]["mean"],
-           "worst_attack": worst, "calibrated_threshold": entry["calibrated_threshold"], "paper_setting": None}
+           "worst_attack": worst, "calibrated_threshold": entry["calibrated_threshold"], "paper_setting": None,
+           "minutes": cost(name)}
     paper = os.path.join(OUT, f"{name}_paper.json")
     if os.path.isfile(paper):
         (p,) = json.load(open(paper))["checkpoints"]
         row["paper_setting"] = {r["attack"]: {"mean": r["mean"], "recall": recall(r)} for r in p["results"]}
     return row
+
+
+def cost(name):
+    """Minutes here: each adversary's training (its .log: the seconds of every run segment, a resumed one too) and
+    the protocol's evaluation (the episodes' seconds in <victim>.log and <victim>_more.log)."""
+    adversaries = {}
+    for log in sorted(glob.glob(os.path.join(OUT, "adversaries", f"{name}__*.log"))):
+        config, seconds, total = log[:-4].split("__")[-1], None, 0.0
+        for line in open(log):
+            found = re.search(r"seconds ([0-9.]+)", line)
+            seconds = float(found.group(1)) if found else seconds
+            if line.startswith("adversary saved") and seconds is not None:
+                total, seconds = total + seconds, None
+        if total:
+            adversaries[config] = total / 60
+    logs = [os.path.join(OUT, f"{name}{suffix}.log") for suffix in ("", "_more")]
+    evaluation = sum(float(x) for log in logs if os.path.isfile(log)
+                     for x in re.findall(r"episodes in ([0-9.]+) s", open(log).read()))
+    return {"adversaries": adversaries, "evaluation": evaluation / 60}
 
 
 def welch(models, a, b):
@@ -149,6 +171,20 @@ def main():
                      f"({median['worst_attack']}) | {len(done)} of 3 | results/robust_rl/{median['victim']}.json |")
     for method, natural, worst, source in PUBLISHED:
         lines.append(f"| {method} (v2) | {natural:g} | {worst:g} | | {source} |")
+    lines += ["", "Cost here, in minutes of this 2-core machine: each learned adversary's training (one core, another "
+              "run beside it; min-max over the grid's configurations of that kind) and the protocol's evaluation of "
+              "the victim under every attack (1 or 2 workers):", "",
+              "| model | seed | sa-rl | sa-rl detector-aware | pa-ad | rs | evaluation |",
+              "| --- | --- | --- | --- | --- | --- | --- |"]
+    for model, rows in models.items():
+        for seed, row in zip((1, 2, 3), rows):
+            if row is None:
+                continue
+            spent = row["minutes"]["adversaries"]
+            kinds = {k: [m for c, m in spent.items() if c.startswith(k) and ("kappa" in c) == ("kappa" in k)]
+                     for k in ("sa-rl", "sa-rl_kappa", "pa-ad", "rs")}
+            cells = [f"{min(v):.1f}-{max(v):.1f}" if len(v) > 1 else f"{v[0]:.1f}" if v else "" for v in kinds.values()]
+            lines.append(f"| {model} | {seed} | " + " | ".join(cells) + f" | {row['minutes']['evaluation']:.1f} |")
     test = welch(models, *RECURRENCE)
     lines += ["", f"Recurrence (the paper's Table 2 question) under this protocol: {RECURRENCE[0]} against "
               f"{RECURRENCE[1]}, per-seed worst cases {[round(x) for x in test['worst_cases'][0]]} against "
