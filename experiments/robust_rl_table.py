@@ -1,5 +1,5 @@
 """results/tables/robust_rl.{md,json} from results/robust_rl/<victim>.json (eval.py --protocol robust-rl; with
-<victim>_more.json: adversaries evaluated later with the protocol's settings, on the same episodes) and
+<victim>_more*.json: adversaries evaluated later with the protocol's settings, on the same episodes) and
 <victim>_paper.json (the paper's raw eps 0.15 at p 0.3): per model and seed, the natural return, each attack (RS,
 SA-RL: the minimum over the grid's final adversaries), the worst case and the attack that reached it, recall at the
 calibrated threshold per attack, the median agent per model beside the published HalfCheetah-v2 numbers.
@@ -59,8 +59,7 @@ def model_row(name):
     if not os.path.isfile(path):
         return None
     (entry,) = json.load(open(path))["checkpoints"]
-    more = os.path.join(OUT, f"{name}_more.json")  # adversaries evaluated later, on the same episodes
-    if os.path.isfile(more):
+    for more in sorted(glob.glob(os.path.join(OUT, f"{name}_more*.json"))):  # adversaries evaluated later, same episodes
         (extra,) = json.load(open(more))["checkpoints"]
         entry["results"] += [r for r in extra["results"] if r["attack"] == "adversary"]
     natural = next(r for r in entry["results"] if r["attack"] == "none")
@@ -100,7 +99,7 @@ def cost(name):
                 total, seconds = total + seconds, None
         if total:
             adversaries[config] = total / 60
-    logs = [os.path.join(OUT, f"{name}{suffix}.log") for suffix in ("", "_more")]
+    logs = [os.path.join(OUT, f"{name}.log"), *sorted(glob.glob(os.path.join(OUT, f"{name}_more*.log")))]
     evaluation = sum(float(x) for log in logs if os.path.isfile(log)
                      for x in re.findall(r"episodes in ([0-9.]+) s", open(log).read()))
     return {"adversaries": adversaries, "evaluation": evaluation / 60}
