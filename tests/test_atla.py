@@ -65,7 +65,7 @@ def test_each_phase_trains_its_own_side_and_resume_restores_the_adversary(tiny_c
     previous = done
     for iteration in (5, 6):
         (tmp_path / str(iteration)).mkdir()
-        longer = dict(previous, args=dict(previous["args"], total_timesteps=iteration * 128))
+        longer = dict(previous, args=dict(previous["args"], total_timesteps=iteration * 128, accel="off"))
         torch.save(longer, tmp_path / str(iteration) / "start.pt")
         result = run(["--resume", str(tmp_path / str(iteration) / "start.pt")], tmp_path)
         assert result.returncode == 0, result.stderr
