@@ -25,12 +25,11 @@ MODELS = {  # model -> the victims' checkpoint names, seeds 1-3
 RECURRENCE = ("TRIDENT (default)", "TRIDENT without LSTM (ff_ablation)")  # the paper's Table 2 question, here
 # why a victim's row is not there yet (its file in results/checkpoints, or none)
 NOT_RUN = {
-    "grid": "not run yet: a victim's grid costs about 2 hours of this 2-core machine (10 adversaries of 8-30 min "
-            "each, then the evaluations); seed 1 of SB3 and of TRIDENT went first",
+    "grid": "not run yet: a victim's grid costs 40-70 minutes of both cores of this machine (9 adversaries of "
+            "7-12 min each on one core, RS under a minute, then the evaluations); SB3 and TRIDENT went first",
     "no checkpoint": "no checkpoint to attack yet: the victim is to be trained (and committed, stripped)",
 }
-REASON = {**{v: "grid" for v in ["sb3_seed2_1M", "sb3_seed3_1M", "paper_trident_ppo_lstm_seed2_2M",
-                                 "paper_trident_ppo_lstm_seed3_2M", "nodetect_seed1_1M"]},
+REASON = {**{v: "grid" for v in ["nodetect_seed1_1M"]},
           **{v: "no checkpoint" for v in ["nodetect_seed2_1M", "nodetect_seed3_1M", "trident_mixture_seed2_2M",
                                           "trident_mixture_seed3_2M", "paper_ff_ablation_seed2_2M",
                                           "paper_ff_ablation_seed3_2M",
