@@ -138,6 +138,11 @@ def summarize(blocks):
 
 
 def main(args):
+    for name, value in (("--episodes", args.episodes), ("--block-size", args.block_size)):
+        if value < 1:
+            evaluation.fail(f"{name} must be >= 1, got {value}")
+    if not 0 <= args.eps < float("inf"):
+        evaluation.fail(f"--eps must be a finite number >= 0, got {args.eps}")
     torch.set_num_threads(1)
     agent, checkpoint = evaluation.load(args.checkpoint)
     learned = adversary_py.load_adversary(args.adversary, [(checkpoint["env_id"], agent.obs_dim, agent.act_dim)])[0] \
