@@ -35,15 +35,34 @@ TINY_FLAGS = {  # the smallest run of each script that trains and writes a check
 
 
 @pytest.fixture(scope="session")
-def tiny_runs(tmp_path_factory):
+def tiny_runs(tmp_path_factory, worker_id):
     """One tiny training run per script, shared by the whole session: {name: (checkpoint, stderr, run folder)}.
-    The five run side by side, each as a user runs it (its own process, its own command line)."""
+    The six run side by side, each as a user runs it (its own process, its own command line). Under pytest-xdist
+    the first worker to ask trains them in the session's shared folder and the other reads what it wrote (tests
+    only read these runs), so the two cores do not both pay for them."""
+    import json
+
+    from filelock import FileLock
+
+    if worker_id == "master":  # no xdist: this session's own folder
+        return train_tiny_runs(tmp_path_factory.mktemp("tiny"))
+    shared = tmp_path_factory.getbasetemp().parent  # this session's folder, above each worker's own
+    with FileLock(str(shared / "tiny_runs.lock")):
+        done = shared / "tiny_runs.json"
+        if not done.is_file():
+            (shared / "tiny").mkdir()
+            done.write_text(json.dumps(train_tiny_runs(shared / "tiny")))
+        return {name: tuple(run) for name, run in json.loads(done.read_text()).items()}
+
+
+def train_tiny_runs(folder):
     import glob
     import subprocess
 
     procs = {}
     for name, flags in TINY_FLAGS.items():
-        cwd = tmp_path_factory.mktemp(name)
+        cwd = folder / name
+        cwd.mkdir()
         command = [sys.executable, script(f"{name}.py"), *flags, "--threads", "1"]
         procs[name] = (cwd, subprocess.Popen(command, cwd=cwd, stdout=subprocess.PIPE, stderr=subprocess.PIPE,
                                              text=True))
