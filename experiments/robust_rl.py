@@ -39,6 +39,8 @@ GRID = {
     "sa-rl_kappa3": ["--kind", "sa-rl", "--learning-rate", "3e-4", "--victim-actions", "mean", "--kappa", "3"],
 }
 DETECTOR_ONLY = ("sa-rl_kappa3",)
+EXTRA = ("sa-rl_lr3e-4_mean_2M", "sa-rl_lr3e-4_mean_2M_seed2")  # a longer budget, run on TRIDENT seed 1 only
+STANDARD = [c for c in GRID if c not in EXTRA]  # every victim's grid: what train runs without --configs
 PAPER_ATTACKS = ["none", "fgsm", "random", "critic", "pgd", "mad"]
 
 
@@ -116,7 +118,7 @@ if __name__ == "__main__":
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("step", choices=["train", "eval", "table"])
     parser.add_argument("victims", nargs="*")
-    parser.add_argument("--configs", nargs="+", default=list(GRID), choices=list(GRID))
+    parser.add_argument("--configs", nargs="+", default=STANDARD, choices=list(GRID))
     parser.add_argument("--jobs", type=int, default=2)
     parser.add_argument("--workers", type=int, default=2)
     args = parser.parse_args()

@@ -19,22 +19,21 @@ MODELS = {  # model -> the victims' checkpoint names, seeds 1-3
     "TRIDENT (default)": [f"paper_trident_ppo_lstm_seed{s}_2M" for s in (1, 2, 3)],
     "TRIDENT without detector (nodetect)": [f"nodetect_seed{s}_1M" for s in (1, 2, 3)],
     "TRIDENT mixture": [f"trident_mixture_seed{s}_2M" for s in (1, 2, 3)],
-    "TRIDENT without LSTM (ff_ablation)": [f"paper_ff_ablation_seed{s}_2M" for s in (1, 2, 3)],
+    "TRIDENT without LSTM (ff_ablation)": ["paper_ff_ablation_seed1_2M",  # the paper sweep's; 2-3: the same defaults
+                                           "ff_ablation_seed2_2M", "ff_ablation_seed3_2M"],
     "TRIDENT vs a learned adversary (trident_atla)": [f"trident_atla_seed{s}_3M" for s in (1, 2, 3)],
 }
-RECURRENCE = ("TRIDENT (default)", "TRIDENT without LSTM (ff_ablation)")  # the paper's Table 2 question, here
+RECURRENCE = [("TRIDENT (default)", "TRIDENT without LSTM (ff_ablation)"),  # the paper's Table 2 question, here
+              ("TRIDENT without detector (nodetect)", "TRIDENT without LSTM (ff_ablation)")]  # an LSTM, no detector
 # why a victim's row is not there yet (its file in results/checkpoints, or none)
 NOT_RUN = {
     "grid": "not run yet: a victim's grid costs 40-70 minutes of both cores of this machine (9 adversaries of "
             "7-12 min each on one core, RS under a minute, then the evaluations); SB3 and TRIDENT went first",
     "no checkpoint": "no checkpoint to attack yet: the victim is to be trained (and committed, stripped)",
 }
-REASON = {**{v: "grid" for v in ["nodetect_seed1_1M"]},
-          **{v: "no checkpoint" for v in ["nodetect_seed2_1M", "nodetect_seed3_1M", "trident_mixture_seed2_2M",
-                                          "trident_mixture_seed3_2M", "paper_ff_ablation_seed2_2M",
-                                          "paper_ff_ablation_seed3_2M",
+REASON = {**{v: "no checkpoint" for v in ["trident_mixture_seed2_2M", "trident_mixture_seed3_2M",
                                           *[f"trident_atla_seed{s}_3M" for s in (1, 2, 3)]]},
-          "paper_ff_ablation_seed1_2M": "grid", "trident_mixture_seed1_2M": "grid"}
+          "trident_mixture_seed1_2M": "grid"}
 COLUMNS = ["random", "critic", "pgd", "mad", "rs", "sa-rl", "pa-ad", "sa-rl detector-aware"]
 PUBLISHED = [  # HalfCheetah-v2 on MuJoCo 1.5, eps 0.15: ../shared/reference/robust_rl_protocol.md's sources
     ("vanilla PPO", 7116.7, -660.5, "ATLA_robust_RL README"),
@@ -58,7 +57,8 @@ def model_row(name):
     if not os.path.isfile(path):
         return None
     (entry,) = json.load(open(path))["checkpoints"]
-    for more in sorted(glob.glob(os.path.join(OUT, f"{name}_more*.json"))):  # adversaries evaluated later, same episodes
+    # adversaries evaluated later, on the same episodes
+    for more in sorted(glob.glob(os.path.join(OUT, f"{name}_more*.json"))):
         (extra,) = json.load(open(more))["checkpoints"]
         entry["results"] += [r for r in extra["results"] if r["attack"] == "adversary"]
     natural = next(r for r in entry["results"] if r["attack"] == "none")
@@ -183,12 +183,15 @@ def main():
                      for k in ("sa-rl", "sa-rl_kappa", "pa-ad", "rs")}
             cells = [f"{min(v):.1f}-{max(v):.1f}" if len(v) > 1 else f"{v[0]:.1f}" if v else "" for v in kinds.values()]
             lines.append(f"| {model} | {seed} | " + " | ".join(cells) + f" | {row['minutes']['evaluation']:.1f} |")
-    test = welch(models, *RECURRENCE)
-    lines += ["", f"Recurrence (the paper's Table 2 question) under this protocol: {RECURRENCE[0]} against "
-              f"{RECURRENCE[1]}, per-seed worst cases {[round(x) for x in test['worst_cases'][0]]} against "
-              f"{[round(x) for x in test['worst_cases'][1]]}: " +
-              (f"Welch t = {test['t']:.2f}, p = {test['p']:.3f}." if test["p"] is not None else
-               "Welch's test needs at least 2 seeds of each.")]
+    tests = [welch(models, *pair) for pair in RECURRENCE]
+    lines += ["", "Recurrence (the paper's Table 2 question) under this protocol, Welch's t-test on the per-seed "
+              "worst cases:", ""]
+    for test in tests:
+        a, b = test["models"]
+        lines.append(f"- {a} {[round(x) for x in test['worst_cases'][0]]} against {b} "
+                     f"{[round(x) for x in test['worst_cases'][1]]}: " +
+                     (f"t = {test['t']:.2f}, p = {test['p']:.3f}." if test["p"] is not None else
+                      "the test needs at least 2 seeds of each."))
     lines += ["", "The paper's own setting on the same models: raw eps 0.15 at p 0.3 (`--attack-space raw "
               "--p-attack 0.3`), 50 episodes:", "", "| model | seed | clean | fgsm | random | critic | pgd | mad |",
               "| --- | --- | --- | --- | --- | --- | --- | --- |"]
@@ -203,7 +206,7 @@ def main():
         f.write("\n".join(lines) + "\n")
     with open(f"{TABLE}.json", "w") as f:
         json.dump({"models": models, "median": medians, "published_v2": PUBLISHED, "columns": COLUMNS,
-                   "recurrence": test,
+                   "recurrence": tests,
                    "not_run": {v: NOT_RUN[r] for v, r in REASON.items()}}, f, indent=1)
     print("\n".join(lines))
     print(f"\nwrote {TABLE}.md and {TABLE}.json")

@@ -127,7 +127,9 @@ def test_a_tiny_adversary_round_trips_through_eval_and_the_protocol_is_determini
     table = json.loads((tmp_path / "table.json").read_text())
     (row, *missing) = table["models"]["TRIDENT (default)"]
     assert row["worst_case"] == summary["worst_case"] and missing == [None, None] and row["learned_adversaries"] == 3
-    assert table["recurrence"]["p"] is None  # one seed of TRIDENT, none of the feed-forward ablation
+    # one seed of TRIDENT, none of the feed-forward ablation or of nodetect: neither test has its two seeds
+    assert [t["p"] for t in table["recurrence"]] == [None, None]
+    assert [t["models"][1] for t in table["recurrence"]] == ["TRIDENT without LSTM (ff_ablation)"] * 2
     assert set(row["attacks"]) == {"random", "critic", "pgd", "mad", "sa-rl detector-aware", "pa-ad", "rs"}
     assert "not run" in (tmp_path / "table.md").read_text()
 
