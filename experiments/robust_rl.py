@@ -49,7 +49,11 @@ def victim_name(path):
 
 
 def has_detector(path):
-    return torch.load(path, weights_only=True)["algo"] != "sb3_baseline"
+    """Whether the victim has a detection head (SB3 PPO and nodetect have none): what a detector-aware config needs."""
+    sys.path.insert(0, ROOT)
+    import eval as eval_py
+
+    return hasattr(eval_py.load(path)[0], "detect")
 
 
 def adversary_path(victim, config):
@@ -86,10 +90,10 @@ def train(victims, configs, jobs):
             if proc.poll() is None:
                 continue
             running.remove(job)
-            (done,) = glob.glob(os.path.join(run_dir, "*", "adversary.pt"))
-            if proc.returncode != 0:
+            if proc.returncode != 0:  # the grid goes on; a rerun tries this one again
                 print(f"FAILED {victim_name(victim)} {config} (exit {proc.returncode}; see its .log)", flush=True)
                 continue
+            (done,) = glob.glob(os.path.join(run_dir, "*", "adversary.pt"))
             strip(done, adversary_path(victim, config))
             png = os.path.join(os.path.dirname(done), "curve.png")
             os.replace(png, adversary_path(victim, config).replace(".pt", ".png"))

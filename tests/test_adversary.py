@@ -226,3 +226,12 @@ def test_an_adversary_run_killed_part_way_resumes_and_finishes(tiny_checkpoints,
     assert checkpoint["global_step"] == total and glob.glob(str(tmp_path / "runs" / "*")) == [os.path.dirname(path)]
     steps = checkpoint["curve"]["step"]
     assert steps == sorted(steps) and steps[-1] == total and killed_at in steps  # the curve goes on from the kill
+
+
+def test_the_grid_gives_the_detector_aware_adversary_only_to_victims_with_a_detector(tiny_checkpoints):
+    sys.path.insert(0, os.path.join(os.path.dirname(script("eval.py")), "experiments"))
+    import robust_rl
+
+    names = ["trident_ppo_lstm", "ff_ablation", "trident_mixture", "nodetect_ablation", "sb3_baseline"]
+    assert [robust_rl.has_detector(tiny_checkpoints[n]) for n in names] == [True, True, True, False, False]
+    assert "sa-rl_kappa3" in robust_rl.STANDARD and not set(robust_rl.EXTRA) & set(robust_rl.STANDARD)
