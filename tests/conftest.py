@@ -41,6 +41,8 @@ def tiny_runs(tmp_path_factory, worker_id):
     the first worker to ask trains them in the session's shared folder and the other reads what it wrote (tests
     only read these runs), so the two cores do not both pay for them."""
     import json
+    import tempfile
+    from pathlib import Path
 
     from filelock import FileLock
 
@@ -49,9 +51,8 @@ def tiny_runs(tmp_path_factory, worker_id):
     shared = tmp_path_factory.getbasetemp().parent  # this session's folder, above each worker's own
     with FileLock(str(shared / "tiny_runs.lock")):
         done = shared / "tiny_runs.json"
-        if not done.is_file():
-            (shared / "tiny").mkdir()
-            done.write_text(json.dumps(train_tiny_runs(shared / "tiny")))
+        if not done.is_file():  # a fresh folder: if the first worker's runs failed, the next one's error is its own
+            done.write_text(json.dumps(train_tiny_runs(Path(tempfile.mkdtemp(prefix="tiny", dir=shared)))))
         return {name: tuple(run) for name, run in json.loads(done.read_text()).items()}
 
 
