@@ -198,7 +198,7 @@ def test_bad_adversary_flags_are_refused_in_one_line(flags, message, tiny_checkp
 
 
 def test_an_adversary_run_killed_part_way_resumes_and_finishes(tiny_checkpoints, tmp_path):
-    total, interval = 3072, 512
+    total, interval = 2048, 512
     command = [sys.executable, script("adversary.py"), "--victim", tiny_checkpoints["trident_ppo_lstm"], *TINY,
                "--total-timesteps", str(total), "--checkpoint-every", str(interval), "--calibration-episodes", "0"]
     proc = subprocess.Popen(command, cwd=tmp_path, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)

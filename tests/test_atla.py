@@ -45,7 +45,7 @@ def test_the_learned_adversary_perturbs_its_envs_by_eps_hardtanh_a_and_they_are_
     args = atla.Args()
     obs, state, start = torch.randn(NUM_ENVS, OBS_DIM), agent.zero_state(NUM_ENVS), torch.zeros(NUM_ENVS)
     learned = torch.tensor([True, False] * (NUM_ENVS // 2))
-    attack_mask = torch.tensor([True, True, False, False] * (NUM_ENVS // 4))  # the mixture's draw, ignored where learned
+    attack_mask = torch.tensor([True, True, False, False] * (NUM_ENVS // 4))  # the mixture's, ignored where learned
     direction = torch.rand(NUM_ENVS, OBS_DIM) * 2 - 1
     rng = np.random.default_rng(0)
     seen_norm, clean_norm, _, _, _, labels = atla.rollout_step(

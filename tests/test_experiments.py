@@ -16,8 +16,8 @@ sys.path.insert(0, os.path.join(ROOT, "experiments"))
 import aggregate  # noqa: E402
 import sweep  # noqa: E402
 
-TINY = ["num-envs=2", "num-steps=512", "seq-len=16", "num-minibatches=2", "update-epochs=1", "total-timesteps=2048"]
-TINY_FF = ["num-envs=2", "num-steps=512", "num-minibatches=2", "update-epochs=1", "total-timesteps=2048"]
+TINY = ["num-envs=2", "num-steps=256", "seq-len=16", "num-minibatches=2", "update-epochs=1", "total-timesteps=1024"]
+TINY_FF = ["num-envs=2", "num-steps=256", "num-minibatches=2", "update-epochs=1", "total-timesteps=1024"]
 EVALS = ["quick=--attack fgsm none --episodes 2 --calibration-episodes 1 --max-steps 100",
          "grid=--attack fgsm --episodes 1 --calibration-episodes 1 --eps 0.05 0.15 --max-steps 100"]
 

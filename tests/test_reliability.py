@@ -48,7 +48,7 @@ def test_a_run_killed_mid_iteration_resumes_and_finishes_at_the_requested_step(n
     """SIGKILL while training, once a checkpoint past a few intervals exists; --resume then finishes the run, in
     the same folder, having lost at most one checkpoint interval, with each step logged once."""
     sb3 = name == "sb3_baseline"
-    total, log_every, interval = (8192, 512, 1024) if sb3 else (2048, 128, 256)  # env steps
+    total, log_every, interval = (4096, 512, 1024) if sb3 else (2048, 128, 256)  # env steps
     every = str(interval) if sb3 else str(interval // log_every)  # sb3: env steps; the others: iterations
     tag = "time/fps" if sb3 else "charts/SPS"  # logged once per rollout
     flags = [*TINY[name], "--total-timesteps", str(total), "--checkpoint-every", every]
@@ -58,7 +58,7 @@ def test_a_run_killed_mid_iteration_resumes_and_finishes_at_the_requested_step(n
     while time.time() < deadline and not glob.glob(str(tmp_path / "runs" / "*" / CHECKPOINT[name])):
         time.sleep(0.2)
     (path,) = glob.glob(str(tmp_path / "runs" / "*" / CHECKPOINT[name]))
-    while time.time() < deadline and checkpoint_step(path) < 3 * interval:
+    while time.time() < deadline and checkpoint_step(path) < (2 if sb3 else 3) * interval:
         time.sleep(0.05)
     os.kill(proc.pid, signal.SIGKILL)
     proc.wait()
