@@ -134,16 +134,15 @@ def test_non_finite_loss_stops_the_run_without_writing_a_checkpoint(tmp_path):
 
 
 def test_detection_learns_well_above_the_all_clean_baseline(tmp_path):
-    """eps 1.0 is easy to see: within ~20k steps (20 updates of 4 epochs on rollouts of 8 envs x 128 steps) the
-    rollout's detection accuracy must beat the all-clean baseline 1 - p_attack = 0.7 by a wide margin (seeds 1
-    and 2 reach 0.90 and 0.93 over the last three rollouts). Constant learning rate: annealed to 0 over a
-    20-iteration run, it would freeze the detector before it has learned."""
-    result = run(["--eps", "1.0", "--num-steps", "128", "--total-timesteps", "20480", "--update-epochs", "4",
-                  "--no-anneal-lr", "--no-save-model"], tmp_path, timeout=600)
+    """eps 1.0 is easy to see: within ~40k steps (4 epochs per update, under 20 s here) the rollout's detection
+    accuracy must beat the all-clean baseline 1 - p_attack = 0.7 by a wide margin. Constant learning rate:
+    annealed to 0 over a 20-iteration run, it would freeze the detector before it has learned."""
+    result = run(["--eps", "1.0", "--total-timesteps", "40960", "--update-epochs", "4", "--no-anneal-lr",
+                  "--no-save-model"], tmp_path, timeout=600)
     assert result.returncode == 0, result.stderr
     accuracies = [float(a) for a in re.findall(r"det_acc ([0-9.]+)", result.stdout)]
     assert len(accuracies) == 20
-    assert sum(accuracies[-3:]) / 3 > 0.85, accuracies
+    assert sum(accuracies[-3:]) / 3 > 0.9, accuracies
 
 
 def test_benchmark_runs_its_entries_and_writes_json(tmp_path):
