@@ -21,6 +21,7 @@ import time
 import torch
 
 ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
+sys.path.insert(0, ROOT)  # eval.py, imported where a victim is loaded
 OUT = os.path.join(ROOT, "results", "robust_rl")
 # name -> adversary.py flags: the reduced grid (docs/robustness.md says what the published grids add)
 GRID = {
@@ -50,7 +51,6 @@ def victim_name(path):
 
 def has_detector(path):
     """Whether the victim has a detection head (SB3 PPO and nodetect have none): what a detector-aware config needs."""
-    sys.path.insert(0, ROOT)
     import eval as eval_py
 
     return hasattr(eval_py.load(path)[0], "detect")
