@@ -34,51 +34,100 @@ TINY_FLAGS = {  # the smallest run of each script that trains and writes a check
 }
 
 
+def run_script(path, argv, cwd):
+    """`python path *argv` run in cwd, but in this process (a new one spends seconds importing torch): (exit code,
+    stdout, stderr). For runs whose test is about what the script computes; what a process adds (a kill, the
+    environment, an edited copy's own imports) is tested with real processes."""
+    import contextlib
+    import io
+    import runpy
+
+    out, err, code = io.StringIO(), io.StringIO(), 0
+    argv_before, cwd_before, threads_before = sys.argv, os.getcwd(), torch.get_num_threads()
+    sys.argv = [path, *argv]
+    os.chdir(cwd)
+    try:
+        with contextlib.redirect_stdout(out), contextlib.redirect_stderr(err):
+            runpy.run_path(path, run_name="__main__")
+    except SystemExit as e:  # as the interpreter exits: None is 0, a message goes to stderr with status 1
+        code = e.code if isinstance(e.code, int) else 0 if e.code is None else 1
+        if isinstance(e.code, str):
+            err.write(e.code + "\n")
+    finally:
+        sys.argv = argv_before
+        os.chdir(cwd_before)
+        torch.set_num_threads(threads_before)
+    return code, out.getvalue(), err.getvalue()
+
+
+def run_in_process(command, cwd):
+    """subprocess.run(command, cwd=cwd, capture_output=True, text=True) for command [sys.executable, script, *argv],
+    in this process (run_script)."""
+    import subprocess
+
+    assert command[0] == sys.executable
+    code, out, err = run_script(command[1], command[2:], cwd)
+    return subprocess.CompletedProcess(command, code, out, err)
+
+
+class TinyRuns:
+    """One tiny training run per script, shared by the whole session: runs[name] is (checkpoint, stderr, run
+    folder), trained on first use. Under pytest-xdist a run is trained once, in the session's shared folder, by the
+    first worker to ask for it; the other worker reads what it wrote (tests only read these runs)."""
+
+    def __init__(self, folder, shared):
+        self.folder, self.shared, self.runs = folder, shared, {}
+
+    def __getitem__(self, name):
+        import json
+
+        from filelock import FileLock
+
+        if name not in self.runs:
+            if self.shared is None:
+                self.runs[name] = train_tiny_run(name, self.folder)
+            else:
+                with FileLock(str(self.shared / f"tiny_{name}.lock")):
+                    done = self.shared / f"tiny_{name}.json"
+                    if not done.is_file():  # if the first worker's run failed, the next one's error is its own
+                        done.write_text(json.dumps(train_tiny_run(name, self.folder)))
+                    self.runs[name] = tuple(json.loads(done.read_text()))
+        return self.runs[name]
+
+
 @pytest.fixture(scope="session")
 def tiny_runs(tmp_path_factory, worker_id):
-    """One tiny training run per script, shared by the whole session: {name: (checkpoint, stderr, run folder)}.
-    The six run side by side, each as a user runs it (its own process, its own command line). Under pytest-xdist
-    the first worker to ask trains them in the session's shared folder and the other reads what it wrote (tests
-    only read these runs), so the two cores do not both pay for them."""
-    import json
     import tempfile
     from pathlib import Path
 
-    from filelock import FileLock
-
     if worker_id == "master":  # no xdist: this session's own folder
-        return train_tiny_runs(tmp_path_factory.mktemp("tiny"))
+        return TinyRuns(tmp_path_factory.mktemp("tiny"), None)
     shared = tmp_path_factory.getbasetemp().parent  # this session's folder, above each worker's own
-    with FileLock(str(shared / "tiny_runs.lock")):
-        done = shared / "tiny_runs.json"
-        if not done.is_file():  # a fresh folder: if the first worker's runs failed, the next one's error is its own
-            done.write_text(json.dumps(train_tiny_runs(Path(tempfile.mkdtemp(prefix="tiny", dir=shared)))))
-        return {name: tuple(run) for name, run in json.loads(done.read_text()).items()}
+    return TinyRuns(Path(tempfile.mkdtemp(prefix=f"tiny_{worker_id}_", dir=shared)), shared)
 
 
-def train_tiny_runs(folder):
+def train_tiny_run(name, folder):
     import glob
-    import subprocess
 
-    procs = {}
-    for name, flags in TINY_FLAGS.items():
-        cwd = folder / name
-        cwd.mkdir()
-        command = [sys.executable, script(f"{name}.py"), *flags, "--threads", "1"]
-        procs[name] = (cwd, subprocess.Popen(command, cwd=cwd, stdout=subprocess.PIPE, stderr=subprocess.PIPE,
-                                             text=True))
-    runs = {}
-    for name, (cwd, proc) in procs.items():
-        _, stderr = proc.communicate(timeout=600)
-        assert proc.returncode == 0, stderr
-        (checkpoint,) = glob.glob(str(cwd / "runs" / "*" / "*.pt"))
-        runs[name] = (checkpoint, stderr, os.path.dirname(checkpoint))
-    return runs
+    cwd = folder / name
+    cwd.mkdir()
+    code, _, stderr = run_script(script(f"{name}.py"), [*TINY_FLAGS[name], "--threads", "1"], cwd)
+    assert code == 0, stderr
+    (checkpoint,) = glob.glob(str(cwd / "runs" / "*" / "*.pt"))
+    return checkpoint, stderr, os.path.dirname(checkpoint)
+
+
+class TinyCheckpoints:
+    def __init__(self, runs):
+        self.runs = runs
+
+    def __getitem__(self, name):
+        return self.runs[name][0]
 
 
 @pytest.fixture(scope="session")
 def tiny_checkpoints(tiny_runs):
-    return {name: run[0] for name, run in tiny_runs.items()}
+    return TinyCheckpoints(tiny_runs)
 
 
 def parse_and_check(module, argv, capsys, monkeypatch):

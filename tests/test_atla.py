@@ -1,7 +1,6 @@
 """trident_atla.py: TRIDENT trained against a co-trained learned adversary as well as the mixture."""
 import glob
 import os
-import subprocess
 import sys
 
 import numpy as np
@@ -9,7 +8,7 @@ import pytest
 import torch
 
 import trident_atla as atla
-from conftest import TINY_FLAGS, parse_and_check, script
+from conftest import TINY_FLAGS, parse_and_check, run_in_process, script
 
 OBS_DIM, ACT_DIM, NUM_ENVS = 17, 6, 8
 
@@ -20,9 +19,7 @@ def agent_params(checkpoint):
 
 
 def run(flags, cwd):
-    result = subprocess.run([sys.executable, script("trident_atla.py"), *flags, "--threads", "1"], cwd=cwd,
-                            capture_output=True, text=True, timeout=300)
-    return result
+    return run_in_process([sys.executable, script("trident_atla.py"), *flags, "--threads", "1"], cwd)
 
 
 def test_with_the_adversary_removed_it_trains_the_mixture_step_for_step(tiny_checkpoints, tmp_path):

@@ -1,4 +1,5 @@
-"""The script through its command line, on the real HalfCheetah-v5."""
+"""The script through its command line, on the real HalfCheetah-v5: in this process where the test is about what
+it trains (run), as its own process where it is about the process (its imports, PATH, an edited copy)."""
 import glob
 import json
 import os
@@ -10,14 +11,14 @@ import sys
 import pytest
 import torch
 
-from conftest import ROOT, parse_and_check, script
+from conftest import ROOT, parse_and_check, run_in_process, script
 
 TINY = ["--num-envs", "2", "--num-steps", "64", "--seq-len", "16", "--num-minibatches", "2", "--update-epochs", "2"]
 
 
-def run(args, cwd, timeout=300):
+def run(args, cwd):
     command = [sys.executable, script("trident_ppo_lstm.py"), *args, "--threads", "1"]  # 1: robust to a busy machine
-    return subprocess.run(command, cwd=cwd, capture_output=True, text=True, timeout=timeout)
+    return run_in_process(command, cwd)
 
 
 def test_smoke_run_writes_a_checkpoint_and_tensorboard_events(tmp_path):
@@ -118,10 +119,8 @@ def test_without_a_compiler_the_rollout_step_is_the_readable_one(tmp_path):
 
 def test_an_env_that_terminates_where_it_truncates_needs_no_bootstrap(tmp_path):
     """Every env ends both ways at the same step: the set of envs to bootstrap is empty, and the loop goes on."""
-    result = subprocess.run([sys.executable, script("trident_ppo_lstm.py"), *TINY, "--env-id", "stub_envs:BothEnds-v0",
-                             "--total-timesteps", "256", "--no-track", "--no-save-model", "--threads", "1"],
-                            cwd=tmp_path, capture_output=True, text=True, timeout=300,
-                            env={**os.environ, "PYTHONPATH": os.path.join(ROOT, "tests")})
+    result = run([*TINY, "--env-id", "stub_envs:BothEnds-v0", "--total-timesteps", "256", "--no-track",
+                  "--no-save-model"], tmp_path)  # tests/ is on this process's path
     assert result.returncode == 0, result.stderr
     assert "iter 2/2 step 256" in result.stdout
 
@@ -138,7 +137,7 @@ def test_detection_learns_well_above_the_all_clean_baseline(tmp_path):
     accuracy must beat the all-clean baseline 1 - p_attack = 0.7 by a wide margin. Constant learning rate:
     annealed to 0 over a 20-iteration run, it would freeze the detector before it has learned."""
     result = run(["--eps", "1.0", "--total-timesteps", "40960", "--update-epochs", "4", "--no-anneal-lr",
-                  "--no-save-model"], tmp_path, timeout=600)
+                  "--no-save-model"], tmp_path)
     assert result.returncode == 0, result.stderr
     accuracies = [float(a) for a in re.findall(r"det_acc ([0-9.]+)", result.stdout)]
     assert len(accuracies) == 20

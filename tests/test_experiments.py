@@ -10,7 +10,7 @@ import numpy as np
 import pytest
 from scipy import stats
 
-from conftest import ROOT
+from conftest import ROOT, run_script
 
 sys.path.insert(0, os.path.join(ROOT, "experiments"))
 import aggregate  # noqa: E402
@@ -27,15 +27,28 @@ def jobs(results, name, scripts, grid, seeds=(1, 2), evals=EVALS):
                                    results=str(results)))
 
 
+def run_logged_in_process(command, cwd, log):
+    """sweep.run_logged, with the script run in this process: the job's logic (resume, attempts, records) is the
+    sweep's own; a real process per command is tested by the submitit and new-label tests."""
+    import shlex
+
+    assert command[0] == sys.executable
+    with open(log, "a") as out:
+        out.write(f"\n$ {shlex.join(command)}\n")
+    code, stdout, stderr = run_script(command[1], command[2:], cwd)
+    with open(log, "a") as out:
+        out.write(stdout + stderr)
+    return code
+
+
 @pytest.fixture(scope="module")
 def tiny_sweep(tmp_path_factory):
     """Two arms (TRIDENT, FF ablation) x two seeds, trained and evaluated for real through run_job."""
     results = tmp_path_factory.mktemp("sweeps")
     todo = jobs(results, "tiny", ["trident_ppo_lstm.py"], TINY) + jobs(results, "tiny", ["ff_ablation.py"], TINY_FF)
-    from concurrent.futures import ThreadPoolExecutor
-
-    with ThreadPoolExecutor(2) as pool:  # two jobs at a time, as the sweep runs here (each job is a subprocess)
-        reports = list(pool.map(sweep.run_job, todo))
+    with pytest.MonkeyPatch.context() as patch:
+        patch.setattr(sweep, "run_logged", run_logged_in_process)
+        reports = [sweep.run_job(job) for job in todo]
     assert [r["status"] for r in reports] == ["complete"] * 4, reports
     return results / "tiny", todo
 
@@ -90,7 +103,9 @@ def test_a_new_evaluation_label_runs_only_that_evaluation(tiny_sweep):
     assert json.loads((folder / "eval_extra.json").read_text())["checkpoints"][0]["results"][0]["attack"] == "random"
 
 
-def test_an_interrupted_job_resumes_training_from_its_checkpoint_and_runs_only_the_missing_eval(tmp_path):
+def test_an_interrupted_job_resumes_training_from_its_checkpoint_and_runs_only_the_missing_eval(tmp_path,
+                                                                                                 monkeypatch):
+    monkeypatch.setattr(sweep, "run_logged", run_logged_in_process)
     job = jobs(tmp_path, "resume", ["trident_ppo_lstm.py"], TINY + ["checkpoint-every=1"], seeds=(1,))[0]
     assert sweep.run_job(job)["status"] == "complete"
     folder = Path(job["folder"])

@@ -2,7 +2,6 @@
 --correct."""
 import glob
 import json
-import subprocess
 import sys
 
 import numpy as np
@@ -11,7 +10,7 @@ import torch
 
 import eval as eval_py
 import trident_mixture as mixture
-from conftest import parse_and_check, run_eval_in_process, script
+from conftest import parse_and_check, run_eval_in_process, run_in_process, script
 
 OBS_DIM, ACT_DIM, NUM_ENVS = 17, 6, 8
 TINY = ["--num-envs", "2", "--num-steps", "64", "--seq-len", "16", "--num-minibatches", "2", "--update-epochs", "1",
@@ -131,8 +130,7 @@ def test_with_every_piece_removed_it_trains_the_papers_algorithm_step_for_step(t
     """--attacks fgsm --eps-range None --noise-prob 0: the same checkpoint as trident_ppo_lstm.py, bit for bit."""
     for name, flags in (("trident_ppo_lstm", []), ("trident_mixture", ["--attacks", "fgsm", "--eps-range", "None",
                                                                      "--noise-prob", "0"])):
-        result = subprocess.run([sys.executable, script(f"{name}.py"), *TINY, *flags, "--exp-name", name],
-                                cwd=tmp_path, capture_output=True, text=True, timeout=300)
+        result = run_in_process([sys.executable, script(f"{name}.py"), *TINY, *flags, "--exp-name", name], tmp_path)
         assert result.returncode == 0, result.stderr
     (main,), (mix,) = (glob.glob(str(tmp_path / "runs" / f"*__{name}__*" / "trident.pt"))
                        for name in ("trident_ppo_lstm", "trident_mixture"))
@@ -143,8 +141,8 @@ def test_with_every_piece_removed_it_trains_the_papers_algorithm_step_for_step(t
 
 def test_the_mixture_trains_on_other_draws_than_the_paper(tmp_path):
     every_attack = ["fgsm", "pgd", "random", "mad", "adaptive"]
-    result = subprocess.run([sys.executable, script("trident_mixture.py"), *TINY, "--noise-prob", "0.5", "--attacks",
-                             *every_attack], cwd=tmp_path, capture_output=True, text=True, timeout=300)
+    result = run_in_process([sys.executable, script("trident_mixture.py"), *TINY, "--noise-prob", "0.5", "--attacks",
+                             *every_attack], tmp_path)
     assert result.returncode == 0, result.stderr
     (path,) = glob.glob(str(tmp_path / "runs" / "*" / "trident.pt"))
     args = torch.load(path, weights_only=True)["args"]

@@ -13,7 +13,7 @@ from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
 
 import eval as eval_py
-from conftest import parse_and_check, script
+from conftest import parse_and_check, run_script, script
 
 TRIDENT_FAMILY = ["trident_ppo_lstm", "nodetect_ablation", "ff_ablation", "trident_mixture"]
 FF_TINY = ["--num-envs", "2", "--num-steps", "64", "--num-minibatches", "2", "--update-epochs", "1", "--threads", "1"]
@@ -99,14 +99,11 @@ def test_the_same_seed_gives_the_same_losses(name, accel, tmp_path):
     flags = [*TINY[name], "--total-timesteps", "512", "--no-save-model", "--seed", "3"]
     if accel:  # ff_ablation has no accelerator
         flags += ["--accel", accel]
-    procs = []
-    for k in range(2):  # the two runs side by side, one thread each
-        (tmp_path / str(k)).mkdir()
-        procs.append(subprocess.Popen([sys.executable, script(f"{name}.py"), *flags], cwd=tmp_path / str(k),
-                                      stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL))
     runs = []
-    for k, proc in enumerate(procs):
-        assert proc.wait(timeout=300) == 0
+    for k in range(2):  # one after the other in this process, one thread each
+        (tmp_path / str(k)).mkdir()
+        code, _, err = run_script(script(f"{name}.py"), flags, tmp_path / str(k))
+        assert code == 0, err
         (run_dir,) = glob.glob(str(tmp_path / str(k) / "runs" / "*"))
         runs.append({tag: scalars(run_dir, tag) for tag in ("losses/value_loss", "losses/policy_loss",
                                                             "losses/approx_kl", "losses/explained_variance")})

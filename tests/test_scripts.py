@@ -8,7 +8,7 @@ import sys
 
 import pytest
 import torch
-from conftest import TINY_FLAGS, parse_and_check, run_eval_in_process, script
+from conftest import TINY_FLAGS, parse_and_check, run_eval_in_process, run_in_process, script
 
 TRIDENT_FAMILY = ["trident_ppo_lstm", "nodetect_ablation", "ff_ablation"]
 SCRIPTS = TRIDENT_FAMILY + ["trident_mixture", "trident_atla", "sb3_baseline"]
@@ -154,8 +154,8 @@ def test_eps_out_of_range_is_refused_on_the_command_line(name, tmp_path):
 def test_a_terminating_mujoco_task_trains_and_evaluates_episodes_that_end_early(env_id, tmp_path, capsys):
     """Hopper, Walker2d and Ant end an episode when the body falls: the rollout then starts the next episode with
     no bootstrap (test_gae.py), and eval.py scores each episode to its own end."""
-    result = subprocess.run([sys.executable, script("trident_ppo_lstm.py"), *TINY_FLAGS["trident_ppo_lstm"], "--env-id",
-                             env_id, "--threads", "1"], cwd=tmp_path, capture_output=True, text=True, timeout=600)
+    result = run_in_process([sys.executable, script("trident_ppo_lstm.py"), *TINY_FLAGS["trident_ppo_lstm"], "--env-id",
+                             env_id, "--threads", "1"], tmp_path)
     assert result.returncode == 0, result.stderr
     (checkpoint,) = glob.glob(str(tmp_path / "runs" / "*" / "trident.pt"))
     out = tmp_path / "eval.json"
