@@ -11,7 +11,7 @@ import sys
 import pytest
 import torch
 
-from conftest import ROOT, parse_and_check, run_in_process, script
+from conftest import parse_and_check, run_in_process, script
 
 TINY = ["--num-envs", "2", "--num-steps", "64", "--seq-len", "16", "--num-minibatches", "2", "--update-epochs", "2"]
 
@@ -98,9 +98,8 @@ def test_an_edited_copy_trains_on_its_own_code(tmp_path):
     critic = "layer_init(nn.Linear(hidden, hidden)), nn.Tanh(), layer_init(nn.Linear(hidden, 1), std=1.0),"
     assert source.count(critic) == 1
     (tmp_path / "edited.py").write_text(source.replace(critic, critic.replace("nn.Tanh()", "nn.ReLU()")))
-    result = subprocess.run([sys.executable, "edited.py", *TINY, "--total-timesteps", "256", "--no-track",
-                             "--no-save-model", "--threads", "1"], cwd=tmp_path, capture_output=True, text=True,
-                            timeout=300, env={**os.environ, "PYTHONPATH": ROOT})
+    result = run_in_process([sys.executable, str(tmp_path / "edited.py"), *TINY, "--total-timesteps", "256",
+                             "--no-track", "--no-save-model", "--threads", "1"], tmp_path)  # plumbing: from the root
     assert result.returncode == 0, result.stderr
     assert result.stderr.strip().splitlines() == [
         "accel: refused: agent.critic is not Linear-Tanh-Linear (['Linear', 'ReLU', 'Linear']); running the readable "

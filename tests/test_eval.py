@@ -1,12 +1,11 @@
 import json
-import subprocess
 import sys
 
 import numpy as np
 import pytest
 import torch
 
-from conftest import run_eval_in_process, script
+from conftest import run_eval_in_process, run_in_process, script
 import eval as eval_py
 from eval import attack_observation, attack_scale, detection_metrics, run_episodes
 from trident_ppo_lstm import Agent, fgsm_attack
@@ -374,8 +373,7 @@ def test_bad_eval_flags_are_refused_in_one_line(tiny_checkpoint, capsys, flags, 
     (["--no-such-flag"], "Unrecognized options: --no-such-flag"),
 ])
 def test_a_flag_eval_does_not_take_gets_one_line_on_the_command_line(argv, message, tmp_path):
-    result = subprocess.run([sys.executable, script("eval.py"), "x.pt", *argv], cwd=tmp_path, capture_output=True,
-                            text=True, timeout=120)
+    result = run_in_process([sys.executable, script("eval.py"), "x.pt", *argv], tmp_path)
     assert result.returncode == 2 and message in result.stderr, result.stderr
     assert len(result.stderr.strip().splitlines()) == 1 and "Traceback" not in result.stderr
 

@@ -7,7 +7,7 @@ import sys
 
 import pytest
 
-from conftest import script
+from conftest import run_in_process, script
 
 TINY = ["--num-envs", "2", "--num-steps", "64", "--seq-len", "16", "--num-minibatches", "2", "--update-epochs", "2"]
 
@@ -72,9 +72,8 @@ def test_track_logs_to_weights_and_biases_and_capture_video_records_env_0(name, 
 
 
 def test_without_track_there_is_no_wandb_run_but_tensorboard_events_all_the_same(tmp_path):
-    result = subprocess.run([sys.executable, script("trident_ppo_lstm.py"), *TINY, "--total-timesteps", "128",
-                             "--no-save-model", "--threads", "1"], cwd=tmp_path, capture_output=True, text=True,
-                            timeout=300)
+    result = run_in_process([sys.executable, script("trident_ppo_lstm.py"), *TINY, "--total-timesteps", "128",
+                             "--no-save-model", "--threads", "1"], tmp_path)
     assert result.returncode == 0, result.stderr
     (run_dir,) = glob.glob(str(tmp_path / "runs" / "*"))
     assert glob.glob(os.path.join(run_dir, "events.out.tfevents.*")) and not os.path.exists(os.path.join(run_dir,

@@ -13,7 +13,7 @@ from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
 
 import eval as eval_py
-from conftest import parse_and_check, run_script, script
+from conftest import parse_and_check, run_in_process, run_script, script
 
 TRIDENT_FAMILY = ["trident_ppo_lstm", "nodetect_ablation", "ff_ablation", "trident_mixture"]
 FF_TINY = ["--num-envs", "2", "--num-steps", "64", "--num-minibatches", "2", "--update-epochs", "1", "--threads", "1"]
@@ -224,7 +224,7 @@ def test_a_readable_checkpoint_that_does_not_fit_is_refused_in_one_line(edit, me
     checkpoint = torch.load(tiny_checkpoints["trident_ppo_lstm"], weights_only=True)
     edit(checkpoint)
     torch.save(checkpoint, tmp_path / "edited.pt")
-    result = subprocess.run([sys.executable, script("trident_ppo_lstm.py"), "--resume", str(tmp_path / "edited.pt")],
-                            cwd=tmp_path, capture_output=True, text=True, timeout=300)
+    result = run_in_process([sys.executable, script("trident_ppo_lstm.py"), "--resume", str(tmp_path / "edited.pt")],
+                            tmp_path)
     assert result.returncode == 2 and message in result.stderr and "Traceback" not in result.stderr, result.stderr
     assert len(result.stderr.strip().splitlines()) == 1

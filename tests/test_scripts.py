@@ -3,7 +3,6 @@ import glob
 import importlib
 import json
 import shutil
-import subprocess
 import sys
 
 import pytest
@@ -145,8 +144,7 @@ def test_the_copies_share_the_plumbing_and_keep_the_main_scripts_gae_and_bootstr
 
 @pytest.mark.parametrize("name", TRIDENT_FAMILY + ["trident_mixture", "trident_atla"])
 def test_eps_out_of_range_is_refused_on_the_command_line(name, tmp_path):
-    result = subprocess.run([sys.executable, script(f"{name}.py"), "--eps", "inf"], cwd=tmp_path, capture_output=True,
-                            text=True, timeout=120)
+    result = run_in_process([sys.executable, script(f"{name}.py"), "--eps", "inf"], tmp_path)
     assert result.returncode == 2 and "--eps must be a finite number >= 0" in result.stderr
 
 
