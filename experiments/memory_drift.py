@@ -173,4 +173,6 @@ def main(args):
 
 
 if __name__ == "__main__":
-    main(tyro.cli(Args))
+    from sweep import parse_args  # a bad flag: one line, as every tool here gives
+
+    main(parse_args(cls=Args, tool="memory_drift.py"))

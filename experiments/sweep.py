@@ -76,9 +76,9 @@ def parse_args(argv=None, cls=None, tool="sweep.py"):
         with contextlib.redirect_stderr(box):
             return tyro.cli(cls or Args, args=argv)
     except SystemExit as e:
-        lines = [line.strip(" │╭╮╰╯─") for line in box.getvalue().splitlines()]
+        lines = [line.strip(" │╭╮╰╯─|") for line in box.getvalue().splitlines()]  # rich or ASCII box
         if e.code and any(lines[1:]):
-            said = [line for line in lines[1:] if line]
+            said = [line for line in lines[1:] if any(c.isalnum() for c in line)]  # not the rules across the box
             first = f"{said[0]} {said[1]}" if said[0].endswith(":") and len(said) > 1 else said[0]
             print(f"{tool}: error: {first}", file=sys.stderr)
             sys.exit(2)

@@ -42,7 +42,10 @@ def run_script(path, argv, cwd):
     import io
     import runpy
 
-    out, err, code = io.StringIO(), io.StringIO(), 0
+    class Stream(io.StringIO):
+        encoding = "utf-8"  # as a pipe's under a UTF-8 locale: tyro draws its box in ASCII on a stream without one
+
+    out, err, code = Stream(), Stream(), 0
     argv_before, cwd_before, threads_before = sys.argv, os.getcwd(), torch.get_num_threads()
     sys.argv = [path, *argv]
     os.chdir(cwd)

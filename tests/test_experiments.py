@@ -10,7 +10,7 @@ import numpy as np
 import pytest
 from scipy import stats
 
-from conftest import ROOT, run_script
+from conftest import ROOT, run_in_process, run_script
 
 sys.path.insert(0, os.path.join(ROOT, "experiments"))
 import aggregate  # noqa: E402
@@ -77,9 +77,16 @@ def test_the_grid_expands_to_every_combination_seed_by_seed():
     (["--bogus"], "Unrecognized options: --bogus"),
 ])
 def test_bad_sweep_flags_give_one_line(argv, message):
-    run = subprocess.run([sys.executable, os.path.join(ROOT, "experiments", "sweep.py"), "--name", "x", "--dry-run",
-                          *argv], capture_output=True, text=True)
+    run = run_in_process([sys.executable, os.path.join(ROOT, "experiments", "sweep.py"), "--name", "x", "--dry-run",
+                          *argv], ROOT)
     assert run.returncode == 2 and run.stderr.count("\n") == 1 and message in run.stderr, run.stderr
+
+
+def test_a_bad_sweep_flag_gives_one_line_when_stdout_is_not_utf8_either():
+    """tyro draws its error box in ASCII there: the one line is still the message, not the rule across the box."""
+    run = subprocess.run([sys.executable, os.path.join(ROOT, "experiments", "sweep.py"), "--name", "x", "--bogus"],
+                         capture_output=True, text=True, env={**os.environ, "PYTHONIOENCODING": "ascii"})
+    assert run.returncode == 2 and run.stderr == "sweep.py: error: Unrecognized options: --bogus\n", run.stderr
 
 
 def test_a_rerun_skips_complete_jobs(tiny_sweep):
@@ -140,7 +147,7 @@ def test_a_job_trained_with_other_flags_is_refused_not_mixed(tiny_sweep):
 
 
 def test_the_submitit_local_path_runs_a_job_and_reports_a_failed_one_with_its_log(tmp_path):
-    good = jobs(tmp_path, "local", ["trident_ppo_lstm.py"], TINY, seeds=(1,), evals=[EVALS[0]])
+    good = jobs(tmp_path, "local", ["trident_ppo_lstm.py"], TINY, seeds=(1,), evals=[])  # evals: tests above
     bad = jobs(tmp_path, "local", ["trident_ppo_lstm.py"], TINY + ["p-attack=2"], seeds=(1,), evals=[EVALS[0]])
     reports = sweep.launch(sweep.Args(name="local", results=str(tmp_path), workers=2), bad + good)
     by_job = {r["job"]: r for r in reports}
@@ -210,10 +217,10 @@ def test_aggregate_keeps_only_the_arms_and_seeds_asked_for(tiny_sweep):
     ("tune_defaults.py", ["--round", "9"], "tune_defaults.py: error: --round must be one of"),
     ("failed_episodes.py", [], "failed_episodes.py: error: Missing from"),
     ("sweep.py", [], "sweep.py: error: Missing from"),
+    ("memory_drift.py", ["x.pt", "--bogus"], "memory_drift.py: error: Unrecognized options: --bogus"),
 ])
-def test_the_experiment_tools_refuse_bad_flags_in_one_line(tool, argv, message):
-    run = subprocess.run([sys.executable, os.path.join(ROOT, "experiments", tool), *argv], capture_output=True,
-                         text=True)
+def test_the_experiment_tools_refuse_bad_flags_in_one_line(tool, argv, message, tmp_path):
+    run = run_in_process([sys.executable, os.path.join(ROOT, "experiments", tool), *argv], tmp_path)
     assert run.returncode == 2 and run.stderr.count("\n") == 1 and message in run.stderr, run.stderr
 
 
