@@ -37,7 +37,7 @@ TINY_FLAGS = {  # the smallest run of each script that trains and writes a check
 def run_script(path, argv, cwd):
     """`python path *argv` run in cwd, but in this process (a new one spends seconds importing torch): (exit code,
     stdout, stderr). For runs whose test is about what the script computes; what a process adds (a kill, the
-    environment, an edited copy's own imports) is tested with real processes."""
+    environment, a copy with its own plumbing.py beside it) is tested with real processes."""
     import contextlib
     import io
     import runpy
