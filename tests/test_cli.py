@@ -1,5 +1,5 @@
 """The script through its command line, on the real HalfCheetah-v5: in this process where the test is about what
-it trains (run), as its own process where it is about the process (its imports, PATH, an edited copy)."""
+it trains (run), as its own process where it is about the process (PATH, a copy without accel/ beside it)."""
 import glob
 import json
 import os
@@ -132,7 +132,7 @@ def test_non_finite_loss_stops_the_run_without_writing_a_checkpoint(tmp_path):
 
 
 def test_detection_learns_well_above_the_all_clean_baseline(tmp_path):
-    """eps 1.0 is easy to see: within ~40k steps (4 epochs per update, under 20 s here) the rollout's detection
+    """eps 1.0 is easy to see: within ~40k steps (4 epochs per update, about a minute here) the rollout's detection
     accuracy must beat the all-clean baseline 1 - p_attack = 0.7 by a wide margin. Constant learning rate:
     annealed to 0 over a 20-iteration run, it would freeze the detector before it has learned."""
     result = run(["--eps", "1.0", "--total-timesteps", "40960", "--update-epochs", "4", "--no-anneal-lr",
