@@ -27,12 +27,11 @@ RECURRENCE = [("TRIDENT (default)", "TRIDENT without LSTM (ff_ablation)"),  # th
               ("TRIDENT without detector (nodetect)", "TRIDENT without LSTM (ff_ablation)")]  # an LSTM, no detector
 # why a victim's row is not there yet (its file in results/checkpoints, or none)
 NOT_RUN = {
-    "grid": "not run yet: a victim's grid costs 40-150 minutes of both cores of this machine (9 adversaries of "
-            "7-26 min each on one core, RS 1-2, then the evaluations); SB3 and TRIDENT went first",
+    "grid": "not run yet: the victim is committed, its grid not finished; a grid has cost 35-182 core-minutes of "
+            "this machine (adversaries of 6-38 min each on one core, RS 1-2), then 2-20 minutes of evaluation",
     "no checkpoint": "no checkpoint to attack yet: the victim is to be trained (and committed, stripped)",
 }
-REASON = {v: "no checkpoint" for v in ["trident_mixture_seed2_2M", "trident_mixture_seed3_2M",
-                                      *[f"trident_atla_seed{s}_3M" for s in (2, 3)]]}
+REASON = {v: "no checkpoint" for v in [f"trident_atla_seed{s}_3M" for s in (2, 3)]}
 COLUMNS = ["random", "critic", "pgd", "mad", "rs", "sa-rl", "pa-ad", "sa-rl detector-aware"]
 PUBLISHED = [  # HalfCheetah-v2 on MuJoCo 1.5, eps 0.15: ../shared/reference/robust_rl_protocol.md's sources
     ("vanilla PPO", 7116.7, -660.5, "ATLA_robust_RL README"),
