@@ -25,13 +25,14 @@ MODELS = {  # model -> the victims' checkpoint names, seeds 1-3
 }
 RECURRENCE = [("TRIDENT (default)", "TRIDENT without LSTM (ff_ablation)"),  # the paper's Table 2 question, here
               ("TRIDENT without detector (nodetect)", "TRIDENT without LSTM (ff_ablation)")]  # an LSTM, no detector
-# why a victim's row is not there yet (its file in results/checkpoints, or none)
+# why a victim's row is not there yet: no file in results/checkpoints, or its grid not finished
 NOT_RUN = {
     "grid": "not run yet: the victim is committed, its grid not finished; a grid has cost 35-182 core-minutes of "
             "this machine (adversaries of 6-38 min each on one core, RS 1-2), then 2-20 minutes of evaluation",
     "no checkpoint": "no checkpoint to attack yet: the victim is to be trained (and committed, stripped)",
 }
-REASON = {v: "no checkpoint" for v in [f"trident_atla_seed{s}_3M" for s in (2, 3)]}
+REASON = {v: "no checkpoint" for victims in MODELS.values() for v in victims
+          if not os.path.isfile(os.path.join(ROOT, "results", "checkpoints", f"{v}.pt"))}
 COLUMNS = ["random", "critic", "pgd", "mad", "rs", "sa-rl", "pa-ad", "sa-rl detector-aware"]
 PUBLISHED = [  # HalfCheetah-v2 on MuJoCo 1.5, eps 0.15: ../shared/reference/robust_rl_protocol.md's sources
     ("vanilla PPO", 7116.7, -660.5, "ATLA_robust_RL README"),
