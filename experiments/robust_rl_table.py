@@ -25,6 +25,8 @@ MODELS = {  # model -> the victims' checkpoint names, seeds 1-3
 }
 RECURRENCE = [("TRIDENT (default)", "TRIDENT without LSTM (ff_ablation)"),  # the paper's Table 2 question, here
               ("TRIDENT without detector (nodetect)", "TRIDENT without LSTM (ff_ablation)")]  # an LSTM, no detector
+COMPARISONS = [("TRIDENT (default)", "SB3 PPO (clean)"),  # does training under FGSM lift the worst case?
+               ("TRIDENT mixture", "TRIDENT (default)")]  # and training under the mixture of attacks?
 # why a victim's row is not there yet: no file in results/checkpoints, or its grid not finished
 NOT_RUN = {
     "grid": "not run yet: the victim is committed, its grid not finished; a grid has cost 35-182 core-minutes of "
@@ -182,10 +184,13 @@ def main():
                      for k in ("sa-rl", "sa-rl_kappa", "pa-ad", "rs")}
             cells = [f"{min(v):.1f}-{max(v):.1f}" if len(v) > 1 else f"{v[0]:.1f}" if v else "" for v in kinds.values()]
             lines.append(f"| {model} | {seed} | " + " | ".join(cells) + f" | {row['minutes']['evaluation']:.1f} |")
-    tests = [welch(models, *pair) for pair in RECURRENCE]
+    tests, comparisons = ([welch(models, *pair) for pair in pairs] for pairs in (RECURRENCE, COMPARISONS))
     lines += ["", "Recurrence (the paper's Table 2 question) under this protocol, Welch's t-test on the per-seed "
               "worst cases:", ""]
-    for test in tests:
+    for test in tests + [None] + comparisons:
+        if test is None:
+            lines += ["", "The training, the same test:", ""]
+            continue
         a, b = test["models"]
         lines.append(f"- {a} {[round(x) for x in test['worst_cases'][0]]} against {b} "
                      f"{[round(x) for x in test['worst_cases'][1]]}: " +
@@ -205,7 +210,7 @@ def main():
         f.write("\n".join(lines) + "\n")
     with open(f"{TABLE}.json", "w") as f:
         json.dump({"models": models, "median": medians, "published_v2": PUBLISHED, "columns": COLUMNS,
-                   "recurrence": tests,
+                   "recurrence": tests, "comparisons": comparisons,
                    "not_run": {v: NOT_RUN[r] for v, r in REASON.items()}}, f, indent=1)
     print("\n".join(lines))
     print(f"\nwrote {TABLE}.md and {TABLE}.json")
