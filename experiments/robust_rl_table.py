@@ -116,6 +116,13 @@ def welch(models, a, b):
     return {"models": [a, b], "worst_cases": [x, y], "t": float(t), "p": float(p)}
 
 
+def welch_line(test):
+    (a, b), (x, y) = test["models"], test["worst_cases"]
+    return (f"- {a} {[round(v) for v in x]} against {b} {[round(v) for v in y]}: "
+            + (f"t = {test['t']:.2f}, p = {test['p']:.3f}." if test["p"] is not None else
+               "the test needs at least 2 seeds of each."))
+
+
 def fmt(x, pct=False):
     if x is None:
         return "not run"
@@ -187,15 +194,8 @@ def main():
     tests, comparisons = ([welch(models, *pair) for pair in pairs] for pairs in (RECURRENCE, COMPARISONS))
     lines += ["", "Recurrence (the paper's Table 2 question) under this protocol, Welch's t-test on the per-seed "
               "worst cases:", ""]
-    for test in tests + [None] + comparisons:
-        if test is None:
-            lines += ["", "The training, the same test:", ""]
-            continue
-        a, b = test["models"]
-        lines.append(f"- {a} {[round(x) for x in test['worst_cases'][0]]} against {b} "
-                     f"{[round(x) for x in test['worst_cases'][1]]}: " +
-                     (f"t = {test['t']:.2f}, p = {test['p']:.3f}." if test["p"] is not None else
-                      "the test needs at least 2 seeds of each."))
+    lines += [welch_line(test) for test in tests] + ["", "The training, the same test:", ""]
+    lines += [welch_line(test) for test in comparisons]
     lines += ["", "The paper's own setting on the same models: raw eps 0.15 at p 0.3 (`--attack-space raw "
               "--p-attack 0.3`), 50 episodes:", "", "| model | seed | clean | fgsm | random | critic | pgd | mad |",
               "| --- | --- | --- | --- | --- | --- | --- | --- |"]
