@@ -191,7 +191,8 @@ def main():
                      for k in ("sa-rl", "sa-rl_kappa", "pa-ad", "rs")}
             cells = [f"{min(v):.1f}-{max(v):.1f}" if len(v) > 1 else f"{v[0]:.1f}" if v else "" for v in kinds.values()]
             lines.append(f"| {model} | {seed} | " + " | ".join(cells) + f" | {row['minutes']['evaluation']:.1f} |")
-    tests, comparisons = ([welch(models, *pair) for pair in pairs] for pairs in (RECURRENCE, COMPARISONS))
+    tests = [welch(models, *pair) for pair in RECURRENCE]
+    comparisons = [welch(models, *pair) for pair in COMPARISONS]
     lines += ["", "Recurrence (the paper's Table 2 question) under this protocol, Welch's t-test on the per-seed "
               "worst cases:", ""]
     lines += [welch_line(test) for test in tests] + ["", "The training, the same test:", ""]
