@@ -143,6 +143,28 @@ def test_detection_learns_well_above_the_all_clean_baseline(tmp_path):
     assert sum(accuracies[-3:]) / 3 > 0.9, accuracies
 
 
+def test_the_profile_splits_a_tiny_atla_run_into_its_pieces(tmp_path, monkeypatch, capsys):
+    """benchmarks/profile_cpu.py on a tiny trident_atla run, in this process: every piece found and within the total
+    (no timing asserted), and a missing script refused in one line."""
+    from conftest import TINY_FLAGS
+
+    sys.path.insert(0, os.path.dirname(script("benchmarks/profile_cpu.py")))
+    import profile_cpu
+
+    monkeypatch.chdir(tmp_path)
+    out = tmp_path / "profile.json"
+    flags = [script("trident_atla.py"), *TINY_FLAGS["trident_atla"], "--threads", "1", "--json", str(out)]
+    monkeypatch.setattr(sys, "argv", ["profile_cpu.py", *flags])
+    profile_cpu.main()
+    report = json.loads(out.read_text())
+    pieces = report["pieces"]
+    assert all(0 < seconds <= report["total_cpu_seconds"] for seconds in pieces.values()), pieces
+    assert pieces["  perturb: the gradient attacks"] <= pieces["rollout_step: attacks, LSTM step, action"]
+    monkeypatch.setattr(sys, "argv", ["profile_cpu.py", "no_such_script.py"])
+    with pytest.raises(SystemExit, match="give a script to profile"):
+        profile_cpu.main()
+
+
 def test_benchmark_runs_its_entries_and_writes_json(tmp_path):
     """The benchmark's plumbing (no timing is asserted): the two floors and TRIDENT, one round, one rollout."""
     out = tmp_path / "bench.json"
