@@ -26,7 +26,9 @@ MODELS = {  # model -> the victims' checkpoint names, seeds 1-3
 RECURRENCE = [("TRIDENT (default)", "TRIDENT without LSTM (ff_ablation)"),  # the paper's Table 2 question, here
               ("TRIDENT without detector (nodetect)", "TRIDENT without LSTM (ff_ablation)")]  # an LSTM, no detector
 COMPARISONS = [("TRIDENT (default)", "SB3 PPO (clean)"),  # does training under FGSM lift the worst case?
-               ("TRIDENT mixture", "TRIDENT (default)")]  # and training under the mixture of attacks?
+               ("TRIDENT mixture", "TRIDENT (default)"),  # and training under the mixture of attacks?
+               ("TRIDENT vs a learned adversary (trident_atla)", "TRIDENT (default)"),  # and against a learned one?
+               ("TRIDENT vs a learned adversary (trident_atla)", "TRIDENT mixture")]
 # why a victim's row is not there yet: no file in results/checkpoints, or its grid not finished
 NOT_RUN = {
     "grid": "not run yet: the victim is committed, its grid not finished; a grid has cost 35-182 core-minutes of "

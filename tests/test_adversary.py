@@ -130,9 +130,11 @@ def test_a_tiny_adversary_round_trips_through_eval_and_the_protocol_is_determini
     # one seed of TRIDENT, none of the feed-forward ablation or of nodetect: neither test has its two seeds
     assert [t["p"] for t in table["recurrence"]] == [None, None]
     assert [t["models"][1] for t in table["recurrence"]] == ["TRIDENT without LSTM (ff_ablation)"] * 2
+    atla = "TRIDENT vs a learned adversary (trident_atla)"
     assert [t["models"] for t in table["comparisons"]] == [["TRIDENT (default)", "SB3 PPO (clean)"],
-                                                           ["TRIDENT mixture", "TRIDENT (default)"]]
-    assert [t["p"] for t in table["comparisons"]] == [None, None]  # one TRIDENT seed, no SB3 or mixture seed
+                                                           ["TRIDENT mixture", "TRIDENT (default)"],
+                                                           [atla, "TRIDENT (default)"], [atla, "TRIDENT mixture"]]
+    assert [t["p"] for t in table["comparisons"]] == [None] * 4  # one TRIDENT seed, no SB3, mixture or atla seed
     assert set(row["attacks"]) == {"random", "critic", "pgd", "mad", "sa-rl detector-aware", "pa-ad", "rs"}
     assert "not run" in (tmp_path / "table.md").read_text()
 
