@@ -158,6 +158,7 @@ def test_the_profile_splits_a_tiny_atla_run_into_its_pieces(tmp_path, monkeypatc
     profile_cpu.main()
     report = json.loads(out.read_text())
     pieces = report["pieces"]
+    assert 0 <= pieces.pop("imports (once per run)") <= report["total_cpu_seconds"]  # ~0 here: all imported already
     assert all(0 < seconds <= report["total_cpu_seconds"] for seconds in pieces.values()), pieces
     assert pieces["  perturb: the gradient attacks"] <= pieces["rollout_step: attacks, LSTM step, action"]
     monkeypatch.setattr(sys, "argv", ["profile_cpu.py", "no_such_script.py"])
