@@ -36,6 +36,8 @@ def main():
     json_path = None
     if "--json" in argv:
         i = argv.index("--json")
+        if i + 1 == len(argv):
+            sys.exit("profile_cpu.py: --json needs a file to write")
         json_path, argv = argv[i + 1], argv[:i] + argv[i + 2:]
     if not argv or not os.path.isfile(argv[0]):
         sys.exit(f"profile_cpu.py: give a script to profile (got {argv[:1] or 'nothing'})")
@@ -50,7 +52,7 @@ def main():
         profiler.disable()
     stats = pstats.Stats(profiler).stats
     total = max(v[3] for v in stats.values())
-    # the outermost call of each (file, function): cumulative time counts recursion once
+    # a piece's time: the largest cumulative time among the functions it names (the outermost of vector_env's steps)
     pieces = {}
     for label, file_end, name in PIECES:
         match = [v[3] for (f, _, fn), v in stats.items() if fn == name and (f.endswith(file_end) or f == file_end)

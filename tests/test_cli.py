@@ -143,7 +143,7 @@ def test_detection_learns_well_above_the_all_clean_baseline(tmp_path):
     assert sum(accuracies[-3:]) / 3 > 0.9, accuracies
 
 
-def test_the_profile_splits_a_tiny_atla_run_into_its_pieces(tmp_path, monkeypatch, capsys):
+def test_the_profile_splits_a_tiny_atla_run_into_its_pieces(tmp_path, monkeypatch):
     """benchmarks/profile_cpu.py on a tiny trident_atla run, in this process: every piece found and within the total
     (no timing asserted), and a missing script refused in one line."""
     from conftest import TINY_FLAGS
@@ -163,6 +163,9 @@ def test_the_profile_splits_a_tiny_atla_run_into_its_pieces(tmp_path, monkeypatc
     assert pieces["  perturb: the gradient attacks"] <= pieces["rollout_step: attacks, LSTM step, action"]
     monkeypatch.setattr(sys, "argv", ["profile_cpu.py", "no_such_script.py"])
     with pytest.raises(SystemExit, match="give a script to profile"):
+        profile_cpu.main()
+    monkeypatch.setattr(sys, "argv", ["profile_cpu.py", script("trident_atla.py"), "--json"])
+    with pytest.raises(SystemExit, match="--json needs a file"):
         profile_cpu.main()
 
 
