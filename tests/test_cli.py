@@ -148,7 +148,7 @@ def test_the_profile_splits_a_tiny_atla_run_into_its_pieces(tmp_path, monkeypatc
     (no timing asserted), and a missing script refused in one line."""
     from conftest import TINY_FLAGS
 
-    sys.path.insert(0, os.path.dirname(script("benchmarks/profile_cpu.py")))
+    monkeypatch.syspath_prepend(os.path.dirname(script("benchmarks/profile_cpu.py")))
     import profile_cpu
 
     monkeypatch.chdir(tmp_path)
