@@ -29,13 +29,21 @@ COMPARISONS = [("TRIDENT (default)", "SB3 PPO (clean)"),  # does training under 
                ("TRIDENT mixture", "TRIDENT (default)"),  # and training under the mixture of attacks?
                ("TRIDENT vs a learned adversary (trident_atla)", "TRIDENT (default)"),  # and against a learned one?
                ("TRIDENT vs a learned adversary (trident_atla)", "TRIDENT mixture")]
+STUDY = [  # trident_atla on seed 1, one choice changed at a time: (what changed, victim, the training flags)
+    ("nothing (the defaults)", "trident_atla_seed1_3M", ""),
+    ("without the learned adversary", "trident_atla_noadv_seed1_2M",
+     "--adv-share 0 --adversary-iterations 0 --total-timesteps 2000000"),
+    ("without the gradient attacks", "trident_atla_nogradient_seed1_3M", "--p-attack 0"),
+    ("eps in raw units", "trident_atla_raw_seed1_3M", "--attack-space raw"),
+]
+GRADIENT = ("random", "critic", "pgd", "mad")
 # why a victim's row is not there yet: no file in results/checkpoints, or its grid not finished
 NOT_RUN = {
     "grid": "not run yet: the victim is committed, its grid not finished; a grid has cost 35-182 core-minutes of "
             "this machine (adversaries of 6-38 min each on one core, RS 1-2), then 2-20 minutes of evaluation",
     "no checkpoint": "no checkpoint to attack yet: the victim is to be trained (and committed, stripped)",
 }
-REASON = {v: "no checkpoint" for victims in MODELS.values() for v in victims
+REASON = {v: "no checkpoint" for victims in [*MODELS.values(), [v for _, v, _ in STUDY]] for v in victims
           if not os.path.isfile(os.path.join(ROOT, "results", "checkpoints", f"{v}.pt"))}
 COLUMNS = ["random", "critic", "pgd", "mad", "rs", "sa-rl", "pa-ad", "sa-rl detector-aware"]
 PUBLISHED = [  # HalfCheetah-v2 on MuJoCo 1.5, eps 0.15: ../shared/reference/robust_rl_protocol.md's sources
@@ -199,6 +207,28 @@ def main():
               "worst cases:", ""]
     lines += [welch_line(test) for test in tests] + ["", "The training, the same test:", ""]
     lines += [welch_line(test) for test in comparisons]
+    lines += ["", "The study: trident_atla on seed 1 with one choice changed, the same protocol and grid (the gradient "
+              "attacks' column: the lowest of random, critic, pgd and mad; recall: lowest-highest over the attacks):",
+              "", "| changed | training flags | natural (lowest episode) | gradient | rs | sa-rl | pa-ad | "
+              "sa-rl detector-aware | worst case (attack) | recall at 1% FPR |",
+              "| --- | --- | --- | --- | --- | --- | --- | --- | --- | --- |"]
+    study = []
+    for changed, victim, flags in STUDY:
+        row, shown = model_row(victim), f"`{flags}`" if flags else "none"
+        study.append({"changed": changed, "flags": flags, "row": row})
+        if row is None:
+            lines.append(f"| {changed} | {shown} | not run ({REASON.get(victim, 'grid')}) | | | | | | | |")
+            continue
+        natural = next(r for r in json.load(open(os.path.join(OUT, f"{victim}.json")))["checkpoints"][0]["results"]
+                       if r["attack"] == "none")
+        attacks = row["attacks"]
+        gradient = min((c for c in GRADIENT if c in attacks), key=lambda c: attacks[c]["mean"], default=None)
+        cells = [f"{fmt(attacks[gradient]['mean'])} ({gradient})" if gradient else ""]
+        cells += [fmt(attacks[c]["mean"]) if c in attacks else "" for c in COLUMNS[4:]]
+        recalls = [a["recall"] for a in attacks.values() if a["recall"] is not None]
+        recall = f"{fmt(min(recalls), True)}-{fmt(max(recalls), True)}" if recalls else "n/a"
+        lines.append(f"| {changed} | {shown} | {fmt(row['natural'])} ({fmt(natural['worst'])}) | " + " | ".join(cells)
+                     + f" | **{fmt(row['worst_case'])}** ({row['worst_attack']}) | {recall} |")
     lines += ["", "The paper's own setting on the same models: raw eps 0.15 at p 0.3 (`--attack-space raw "
               "--p-attack 0.3`), 50 episodes:", "", "| model | seed | clean | fgsm | random | critic | pgd | mad |",
               "| --- | --- | --- | --- | --- | --- | --- | --- |"]
@@ -213,7 +243,7 @@ def main():
         f.write("\n".join(lines) + "\n")
     with open(f"{TABLE}.json", "w") as f:
         json.dump({"models": models, "median": medians, "published_v2": PUBLISHED, "columns": COLUMNS,
-                   "recurrence": tests, "comparisons": comparisons,
+                   "recurrence": tests, "comparisons": comparisons, "study": study,
                    "not_run": {v: NOT_RUN[r] for v, r in REASON.items()}}, f, indent=1)
     print("\n".join(lines))
     print(f"\nwrote {TABLE}.md and {TABLE}.json")

@@ -2,6 +2,7 @@
 import glob
 import json
 import os
+import shutil
 import signal
 import subprocess
 import sys
@@ -122,6 +123,8 @@ def test_a_tiny_adversary_round_trips_through_eval_and_the_protocol_is_determini
 
     (tmp_path / "rr").mkdir()
     os.replace(tmp_path / "protocol0.json", tmp_path / "rr" / "paper_trident_ppo_lstm_seed1_2M.json")
+    shutil.copy(tmp_path / "rr" / "paper_trident_ppo_lstm_seed1_2M.json",
+                tmp_path / "rr" / "trident_atla_raw_seed1_3M.json")
     robust_rl_table.OUT, robust_rl_table.TABLE = str(tmp_path / "rr"), str(tmp_path / "table")
     robust_rl_table.main()
     table = json.loads((tmp_path / "table.json").read_text())
@@ -137,6 +140,8 @@ def test_a_tiny_adversary_round_trips_through_eval_and_the_protocol_is_determini
     assert [t["p"] for t in table["comparisons"]] == [None] * 4  # one TRIDENT seed, no SB3, mixture or atla seed
     assert set(row["attacks"]) == {"random", "critic", "pgd", "mad", "sa-rl detector-aware", "pa-ad", "rs"}
     assert "not run" in (tmp_path / "table.md").read_text()
+    # the study's rows: the one variant evaluated here, the others not run
+    assert [s["row"] and s["row"]["worst_case"] for s in table["study"]] == [None, None, None, summary["worst_case"]]
 
 
 def test_the_recurrence_test_is_welchs_on_the_per_seed_worst_cases():
