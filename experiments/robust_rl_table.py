@@ -85,6 +85,7 @@ def model_row(name):
                      "configs": sum(column(x) == col for x in entry["results"])} for col, r in cells.items()}
     worst = min(attacks, key=lambda c: attacks[c]["mean"])
     row = {"victim": name, "path": entry["path"], "natural": natural["mean"], "natural_std": natural["std"],
+           "natural_lowest_episode": natural["worst"],
            "episodes": natural["episodes"], "attacks": attacks, "learned_adversaries": learned,
            "worst_case": attacks[worst]["mean"],
            "worst_attack": worst, "calibrated_threshold": entry["calibrated_threshold"], "paper_setting": None,
@@ -219,15 +220,14 @@ def main():
         if row is None:
             lines.append(f"| {changed} | {shown} | not run ({REASON.get(victim, 'grid')}) | | | | | | | |")
             continue
-        natural = next(r for r in json.load(open(os.path.join(OUT, f"{victim}.json")))["checkpoints"][0]["results"]
-                       if r["attack"] == "none")
         attacks = row["attacks"]
         gradient = min((c for c in GRADIENT if c in attacks), key=lambda c: attacks[c]["mean"], default=None)
         cells = [f"{fmt(attacks[gradient]['mean'])} ({gradient})" if gradient else ""]
-        cells += [fmt(attacks[c]["mean"]) if c in attacks else "" for c in COLUMNS[4:]]
+        cells += [fmt(attacks[c]["mean"]) if c in attacks else "" for c in COLUMNS if c not in GRADIENT]
         recalls = [a["recall"] for a in attacks.values() if a["recall"] is not None]
         recall = f"{fmt(min(recalls), True)}-{fmt(max(recalls), True)}" if recalls else "n/a"
-        lines.append(f"| {changed} | {shown} | {fmt(row['natural'])} ({fmt(natural['worst'])}) | " + " | ".join(cells)
+        lines.append(f"| {changed} | {shown} | {fmt(row['natural'])} ({fmt(row['natural_lowest_episode'])}) | "
+                     + " | ".join(cells)
                      + f" | **{fmt(row['worst_case'])}** ({row['worst_attack']}) | {recall} |")
     lines += ["", "The paper's own setting on the same models: raw eps 0.15 at p 0.3 (`--attack-space raw "
               "--p-attack 0.3`), 50 episodes:", "", "| model | seed | clean | fgsm | random | critic | pgd | mad |",
