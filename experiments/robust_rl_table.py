@@ -213,9 +213,9 @@ def main():
               "", "| changed | training flags | natural (lowest episode) | gradient | rs | sa-rl | pa-ad | "
               "sa-rl detector-aware | worst case (attack) | recall at 1% FPR |",
               "| --- | --- | --- | --- | --- | --- | --- | --- | --- | --- |"]
-    study = []
-    for changed, victim, flags in STUDY:
-        row, shown = model_row(victim), f"`{flags}`" if flags else "none"
+    study, built = [], {r["victim"]: r for rows in models.values() for r in rows if r is not None}
+    for changed, victim, flags in STUDY:  # the defaults' row is the table's own; the variants' are read here
+        row, shown = built.get(victim) or model_row(victim), f"`{flags}`" if flags else "none"
         study.append({"changed": changed, "flags": flags, "row": row})
         if row is None:
             lines.append(f"| {changed} | {shown} | not run ({REASON.get(victim, 'grid')}) | | | | | | | |")
