@@ -159,11 +159,13 @@ def main():
                      for c in COLUMNS]
             lines.append(f"| {model} | {seed} | {fmt(row['natural'])} | " + " | ".join(cells)
                          + f" | **{fmt(row['worst_case'])}** ({row['worst_attack']}) | {row['learned_adversaries']} |")
-    lines += ["", "not run (grid): " + NOT_RUN["grid"] + ". not run (no checkpoint): " + NOT_RUN["no checkpoint"]
-              + ". A cell left empty in a row that ran: that attack's adversary is not trained for that victim yet; "
-              "\"learned adversaries\" counts the RS, SA-RL and PA-AD adversaries a row's minima are over (the full "
-              "grid: 4 SA-RL, PA-AD and 3 RS, and the detector-aware SA-RL for a victim with a detector; seed 1 of "
-              "TRIDENT also has two 2M-step SA-RL ones)."]
+    missing = any(row is None for rows in models.values() for row in rows)
+    legend = ("not run (grid): " + NOT_RUN["grid"] + ". not run (no checkpoint): " + NOT_RUN["no checkpoint"] + ". "
+              if missing else "")
+    lines += ["", legend + "A cell left empty in a row that ran: that attack's adversary is not trained for that "
+              "victim yet; \"learned adversaries\" counts the RS, SA-RL and PA-AD adversaries a row's minima are "
+              "over (the full grid: 4 SA-RL, PA-AD and 3 RS, and the detector-aware SA-RL for a victim with a "
+              "detector; seed 1 of TRIDENT also has two 2M-step SA-RL ones)."]
     lines += ["", "Recall of the detector at its calibrated threshold (1% of clean calibration steps flagged), per "
               "attack:", "", "| model | seed | " + " | ".join(COLUMNS) + " |",
               "| --- | --- | " + " | ".join("---" for _ in COLUMNS) + " |"]
@@ -229,6 +231,8 @@ def main():
         lines.append(f"| {changed} | {shown} | {fmt(row['natural'])} ({fmt(row['natural_lowest_episode'])}) | "
                      + " | ".join(cells)
                      + f" | **{fmt(row['worst_case'])}** ({row['worst_attack']}) | {recall} |")
+    if any(s["row"] is None for s in study):
+        lines += ["", "not run (grid): " + NOT_RUN["grid"] + "."]
     lines += ["", "The paper's own setting on the same models: raw eps 0.15 at p 0.3 (`--attack-space raw "
               "--p-attack 0.3`), 50 episodes:", "", "| model | seed | clean | fgsm | random | critic | pgd | mad |",
               "| --- | --- | --- | --- | --- | --- | --- | --- |"]

@@ -139,7 +139,8 @@ def test_a_tiny_adversary_round_trips_through_eval_and_the_protocol_is_determini
                                                            [atla, "TRIDENT (default)"], [atla, "TRIDENT mixture"]]
     assert [t["p"] for t in table["comparisons"]] == [None] * 4  # one TRIDENT seed, no SB3, mixture or atla seed
     assert set(row["attacks"]) == {"random", "critic", "pgd", "mad", "sa-rl detector-aware", "pa-ad", "rs"}
-    assert "not run" in (tmp_path / "table.md").read_text()
+    markdown = (tmp_path / "table.md").read_text()
+    assert "| not run (grid) |" in markdown and "not run (grid): not run yet" in markdown  # a missing row, explained
     # the study's rows: the one variant evaluated here, the others not run
     assert [s["row"] and s["row"]["worst_case"] for s in table["study"]] == [None, None, None, summary["worst_case"]]
 
