@@ -63,6 +63,12 @@ def column(row):
     return f"{kind} detector-aware" if (row["adversary"]["kappa"] or 0) > 0 else kind
 
 
+def legend(victims):
+    """What each "not run (...)" among these victims' rows means, once per reason that occurs."""
+    reasons = {REASON.get(v, "grid") for v in victims}
+    return "".join(f"not run ({r}): {text}. " for r, text in NOT_RUN.items() if r in reasons)
+
+
 def model_row(name):
     path = os.path.join(OUT, f"{name}.json")
     if not os.path.isfile(path):
@@ -159,11 +165,9 @@ def main():
                      for c in COLUMNS]
             lines.append(f"| {model} | {seed} | {fmt(row['natural'])} | " + " | ".join(cells)
                          + f" | **{fmt(row['worst_case'])}** ({row['worst_attack']}) | {row['learned_adversaries']} |")
-    missing = any(row is None for rows in models.values() for row in rows)
-    legend = ("not run (grid): " + NOT_RUN["grid"] + ". not run (no checkpoint): " + NOT_RUN["no checkpoint"] + ". "
-              if missing else "")
-    lines += ["", legend + "A cell left empty in a row that ran: that attack's adversary is not trained for that "
-              "victim yet; \"learned adversaries\" counts the RS, SA-RL and PA-AD adversaries a row's minima are "
+    missing = {v for model, rows in models.items() for v, row in zip(MODELS[model], rows) if row is None}
+    lines += ["", legend(missing) + "A cell left empty in a row that ran: that attack's adversary is not trained for "
+              "that victim yet; \"learned adversaries\" counts the RS, SA-RL and PA-AD adversaries a row's minima are "
               "over (the full grid: 4 SA-RL, PA-AD and 3 RS, and the detector-aware SA-RL for a victim with a "
               "detector; seed 1 of TRIDENT also has two 2M-step SA-RL ones)."]
     lines += ["", "Recall of the detector at its calibrated threshold (1% of clean calibration steps flagged), per "
@@ -231,8 +235,9 @@ def main():
         lines.append(f"| {changed} | {shown} | {fmt(row['natural'])} ({fmt(row['natural_lowest_episode'])}) | "
                      + " | ".join(cells)
                      + f" | **{fmt(row['worst_case'])}** ({row['worst_attack']}) | {recall} |")
-    if any(s["row"] is None for s in study):
-        lines += ["", "not run (grid): " + NOT_RUN["grid"] + "."]
+    missing = {victim for (_, victim, _), s in zip(STUDY, study) if s["row"] is None}
+    if missing:
+        lines += ["", legend(missing).rstrip()]
     lines += ["", "The paper's own setting on the same models: raw eps 0.15 at p 0.3 (`--attack-space raw "
               "--p-attack 0.3`), 50 episodes:", "", "| model | seed | clean | fgsm | random | critic | pgd | mad |",
               "| --- | --- | --- | --- | --- | --- | --- | --- |"]
