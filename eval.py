@@ -44,7 +44,7 @@ import plumbing
 
 # algo recorded in a checkpoint -> the script that defines its Agent and load_agent
 SCRIPTS = {name: name for name in ("trident_ppo_lstm", "ff_ablation", "nodetect_ablation", "sb3_baseline",
-                                    "trident_mixture", "trident_atla")}
+                                    "trident_mixture", "trident_atla", "released")}
 ATTACKS = ("fgsm", "pgd", "critic", "mad", "random", "gaussian", "adaptive", "adaptive-mad", "adversary", "none")
 ROBUST_RL = dict(eps=[0.15], p_attack=1.0, attack_space="normalized", episodes=50,  # the robust-RL protocol
                  attack=["none", "random", "critic", "pgd", "mad"])
@@ -138,7 +138,13 @@ def load(path):
     try:
         checkpoint = torch.load(path, map_location="cpu", weights_only=True)
     except Exception as e:
-        fail(f"{path}: not a readable torch checkpoint ({type(e).__name__}: {first_line(e)})")
+        if "Unsupported global" not in str(e):
+            fail(f"{path}: not a readable torch checkpoint ({type(e).__name__}: {first_line(e)})")
+        import released  # a pickle that names foreign classes: a released agent, read with inert stand-ins, or refused
+
+        checkpoint = {"algo": released.ALGO, "env_id": released.ENV_ID, "args": {}, "released": released.read(path)}
+    if isinstance(checkpoint, dict) and "algo" not in checkpoint and "policy_model" in checkpoint:
+        checkpoint = {"algo": "released", "env_id": "HalfCheetah-v5", "args": {}, "released": checkpoint}  # in part
     if not isinstance(checkpoint, dict) or "algo" not in checkpoint:
         fail(f"{path}: not a checkpoint of this project (no 'algo' recorded)")
     algo = checkpoint["algo"]
@@ -152,7 +158,8 @@ def load(path):
     except ModuleNotFoundError:
         fail(f"{path}: algo {algo!r} needs {SCRIPTS[algo]}.py, which is not in this project")
     try:
-        agent, checkpoint = module.load_agent(path)
+        agent, checkpoint = module.load_agent(path, checkpoint["released"]) if "released" in checkpoint else \
+            module.load_agent(path)
     except Exception as e:
         fail(f"{path}: cannot rebuild the {algo} agent ({type(e).__name__}: {first_line(e)})")
     if not all(torch.isfinite(t).all() for t in agent.state_dict().values() if t.is_floating_point()):
@@ -767,6 +774,25 @@ def check(args):
         fail("--calibration-noise calibrates on one noise level: give one --eps and --calibration-episodes >= 1")
 
 
+def adversary_setting(checkpoint):
+    """(eps, attack space, p_attack) an adversary was trained under, and so is evaluated under: its own eps and
+    units, every step attacked."""
+    return checkpoint["eps"], checkpoint.get("attack_space", "normalized"), 1.0
+
+
+def check_adversary_setting(args, path, checkpoint):
+    """An --adversary row runs at the adversary's own eps, units and attack rate; a flag that says otherwise is
+    refused in one line (a victim's training eps and units are not the adversary's)."""
+    eps, space, p_attack = adversary_setting(checkpoint)
+    if args.eps is not None and [float(e) for e in args.eps] != [eps]:
+        fail(f"--adversary {path}: trained at eps {eps:g}, not --eps {' '.join(f'{e:g}' for e in args.eps)} (leave "
+             "--eps out: its rows run at its own)")
+    if args.attack_space is not None and args.attack_space != space:
+        fail(f"--adversary {path}: trained in {space} units, not --attack-space {args.attack_space}")
+    if args.p_attack is not None and args.p_attack != p_attack:
+        fail(f"--adversary {path}: trained with every step attacked, not --p-attack {args.p_attack:g}")
+
+
 def main(args):
     if args.protocol == "robust-rl":
         import dataclasses
@@ -789,6 +815,8 @@ def main(args):
 
         victims = [(checkpoint["env_id"], agent.obs_dim, agent.act_dim) for _, agent, checkpoint in loaded]
         adversaries = [(p, *adversary.load_adversary(p, victims)) for p in args.adversary]  # each fits every victim
+        for path, _, adversary_checkpoint in adversaries:
+            check_adversary_setting(args, path, adversary_checkpoint)
     if args.video:
         check_rendering(loaded[0][2]["env_id"])
     for path, agent, _ in loaded:
@@ -849,25 +877,30 @@ def evaluate_checkpoint(args, path, agent, checkpoint, noise_std_at, pool, video
     entry = {"path": path, "algo": checkpoint["algo"], "env_id": checkpoint["env_id"],
              "global_step": checkpoint.get("global_step"), "train_seed": train.get("seed"),
              "calibrated_threshold": threshold, "calibration_noise_std": noise and noise[1], "results": []}
-    rows = [(kind, None) for kind in args.attack if kind != "adversary"]
-    rows += [("adversary", adv) for adv in adversaries] if "adversary" in args.attack else []
-    for eps in args.eps or [train.get("eps", 0.15)]:
-        for kind, adv in rows:
-            r = evaluate(agent, checkpoint["env_id"], kind, args.episodes, eps, p_attack, space, args.attack_steps,
-                         noise_std_at(eps), args.seed, threshold, args.kappa, args.correct, repair_eps, repair_space,
-                         args.step_scale, args.restarts, **blocks, adversary=adv)
-            entry["results"].append(r)
-            kind = row_label(r)
-            acc = fmt(r["detection"]["accuracy"], True) if r["detection"] else "- (no detector)"
-            repaired = f", {r['corrected_steps']} steps repaired ({args.correct})" if args.correct != "none" else ""
-            print(f"{path} {kind} eps {eps:g}: return {r['mean']:.1f} ± {r['std']:.1f}, detection acc. {acc}"
-                  f"{repaired}, {r['episodes']} episodes in {r['seconds']:.0f} s", flush=True)
+    rows = [(kind, eps, p_attack, space, None) for eps in args.eps or [train.get("eps", 0.15)]
+            for kind in args.attack if kind != "adversary"]
+    if "adversary" in args.attack:  # each at its own eps, units and attack rate (checked in main)
+        for adv in adversaries:
+            adv_eps, adv_space, adv_p_attack = adversary_setting(adv[2])
+            rows.append(("adversary", adv_eps, adv_p_attack, adv_space, adv))
+    for kind, eps, row_p_attack, row_space, adv in rows:
+        r = evaluate(agent, checkpoint["env_id"], kind, args.episodes, eps, row_p_attack, row_space,
+                     args.attack_steps, noise_std_at(eps), args.seed, threshold, args.kappa, args.correct,
+                     repair_eps, repair_space, args.step_scale, args.restarts, **blocks, adversary=adv)
+        entry["results"].append(r)
+        kind = row_label(r)
+        acc = fmt(r["detection"]["accuracy"], True) if r["detection"] else "- (no detector)"
+        repaired = f", {r['corrected_steps']} steps repaired ({args.correct})" if args.correct != "none" else ""
+        print(f"{path} {kind} eps {eps:g}: return {r['mean']:.1f} ± {r['std']:.1f}, detection acc. {acc}"
+              f"{repaired}, {r['episodes']} episodes in {r['seconds']:.0f} s", flush=True)
     if args.protocol:
         entry["robust_rl"] = summary = worst_case(entry)
         print(f"{path}: natural {summary['natural']:.1f}, worst case {summary['worst_case']:.1f} "
               f"({summary['worst_attack']})", flush=True)
     if video:
         eps = (args.eps or [train.get("eps", 0.15)])[0]
+        if args.attack[0] == "adversary" and adversaries:  # the adversary's own setting, as its row
+            eps, p_attack, space = rows[len(rows) - len(adversaries)][1:4]
         setting = row_setting(agent, checkpoint["env_id"], args.attack[0], eps, p_attack, space, args.attack_steps,
                               noise_std_at(eps), args.seed, threshold, args.kappa, args.correct, repair_eps,
                               repair_space, args.step_scale, args.restarts, args.max_steps, frames=True,

@@ -1,14 +1,18 @@
-"""The robust-RL table: each victim's learned adversaries (adversary.py, a reduced grid), every victim under eval.py
---protocol robust-rl with all of its adversaries, the paper's own setting beside it, and the table.
+"""The robust-RL table: each victim's learned adversaries (adversary.py, one process per group of the grid), every
+victim under eval.py --protocol robust-rl with all of its adversaries, the paper's own setting beside it, and the
+table.
 
-    python experiments/robust_rl.py train results/checkpoints/sb3_seed1_1M.pt ... [--jobs 2] [--configs ...]
-    python experiments/robust_rl.py eval results/checkpoints/sb3_seed1_1M.pt ...
+    python experiments/robust_rl.py train results/checkpoints/sb3_seed1_1M.pt ... [--grid even] [--jobs 2] [--groups G]
+    python experiments/robust_rl.py eval results/checkpoints/sb3_seed1_1M.pt ... [--grid even]
     python experiments/robust_rl.py table
 
-train writes results/robust_rl/adversaries/<victim>__<config>.{pt,png,log} (the checkpoint stripped of its resume
-state); a config whose adversary is there is skipped, so a run can be stopped and started again. eval writes
-results/robust_rl/<victim>.json (the protocol: eps 0.15 normalized, every step, 50 episodes) and
-<victim>_paper.json (raw eps 0.15 at p 0.3, the same episodes). table reads them all.
+Two grids. `even` is the same list of configurations for every victim (docs/robustness.md, "The grid"), in
+results/robust_rl/even/; `reduced` is the smaller one the committed table was measured with, in results/robust_rl/.
+train writes <folder>/adversaries/<victim>__<config>.{pt,png} (the checkpoint stripped of its resume state) and one
+<victim>__<group>.log per group; a group whose adversaries are all there is skipped, and a group stopped part way
+resumes from its run folder, so a run can be stopped and started again. eval writes <folder>/<victim>.json (the
+protocol: eps 0.15 normalized, every step, 50 episodes) and <victim>_paper.json (raw eps 0.15 at p 0.3, the same
+episodes). table reads the reduced grid's files.
 """
 import argparse
 import glob
@@ -21,27 +25,28 @@ import time
 import torch
 
 ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
-sys.path.insert(0, ROOT)  # eval.py, imported where a victim is loaded
-OUT = os.path.join(ROOT, "results", "robust_rl")
-# name -> adversary.py flags: the reduced grid (docs/robustness.md says what the published grids add)
-GRID = {
-    "sa-rl_lr3e-4": ["--kind", "sa-rl", "--learning-rate", "3e-4"],
-    "sa-rl_lr1e-3": ["--kind", "sa-rl", "--learning-rate", "1e-3"],
-    "sa-rl_lr3e-4_mean": ["--kind", "sa-rl", "--learning-rate", "3e-4", "--victim-actions", "mean"],
-    "sa-rl_lr1e-3_mean": ["--kind", "sa-rl", "--learning-rate", "1e-3", "--victim-actions", "mean"],
+sys.path.insert(0, ROOT)  # eval.py and adversary.py, imported where a victim is loaded or a group is named
+FOLDERS = {"reduced": os.path.join(ROOT, "results", "robust_rl"), "even": os.path.join(ROOT, "results", "robust_rl",
+                                                                                         "even")}
+OUT = FOLDERS["reduced"]
+RUNS = os.path.join(ROOT, "runs", "robust_rl")  # the groups' run folders, which a stopped group resumes from
+# the published scans' learning rates for the victim's kind (configs/attack_*_halfcheetah_scan.py of ATLA_robust_RL)
+LEARNING_RATES = {"recurrent": ["1e-3", "3e-3", "1e-2"], "feed-forward": ["3e-4", "1e-3", "3e-3"]}
+RS = {"rs_e0.05_l0.3": ["--kind", "rs", "--rs-eps", "0.05", "--rs-lambda", "0.3"],
+      "rs_e0.1_l1": ["--kind", "rs", "--rs-eps", "0.1", "--rs-lambda", "1"],
+      "rs_e0.2_l3": ["--kind", "rs", "--rs-eps", "0.2", "--rs-lambda", "3"]}
+# the reduced grid: group -> adversary.py flags (a flag given several values makes the group's members)
+REDUCED = {
+    "sa-rl": ["--kind", "sa-rl", "--learning-rate", "3e-4", "1e-3", "--victim-actions", "sample", "mean"],
+    "pa-ad_lr3e-4": ["--kind", "pa-ad", "--learning-rate", "3e-4"],
+    **RS,
+    "sa-rl_kappa3": ["--kind", "sa-rl", "--learning-rate", "3e-4", "--victim-actions", "mean", "--kappa", "3"],
     "sa-rl_lr3e-4_mean_2M": ["--kind", "sa-rl", "--learning-rate", "3e-4", "--victim-actions", "mean",
                              "--total-timesteps", "2000000"],
     "sa-rl_lr3e-4_mean_2M_seed2": ["--kind", "sa-rl", "--learning-rate", "3e-4", "--victim-actions", "mean",
                                    "--total-timesteps", "2000000", "--seed", "2"],
-    "pa-ad_lr3e-4": ["--kind", "pa-ad", "--learning-rate", "3e-4"],
-    "rs_e0.05_l0.3": ["--kind", "rs", "--rs-eps", "0.05", "--rs-lambda", "0.3"],
-    "rs_e0.1_l1": ["--kind", "rs", "--rs-eps", "0.1", "--rs-lambda", "1"],
-    "rs_e0.2_l3": ["--kind", "rs", "--rs-eps", "0.2", "--rs-lambda", "3"],
-    "sa-rl_kappa3": ["--kind", "sa-rl", "--learning-rate", "3e-4", "--victim-actions", "mean", "--kappa", "3"],
 }
-DETECTOR_ONLY = ("sa-rl_kappa3",)
 EXTRA = ("sa-rl_lr3e-4_mean_2M", "sa-rl_lr3e-4_mean_2M_seed2")  # a longer budget, run on TRIDENT seed 1 only
-STANDARD = [c for c in GRID if c not in EXTRA]  # every victim's grid: what train runs without --configs
 PAPER_ATTACKS = ["none", "fgsm", "random", "critic", "pgd", "mad"]
 
 
@@ -49,69 +54,127 @@ def victim_name(path):
     return os.path.splitext(os.path.basename(path))[0]
 
 
-def has_detector(path):
-    """Whether the victim has a detection head (SB3 PPO and nodetect have none): what a detector-aware config needs."""
+def victim_kind(path):
+    """(recurrent or feed-forward, whether it has a detection head): what the grid's learning rates and its
+    detector-aware configurations depend on."""
     import eval as eval_py
 
-    return hasattr(eval_py.load(path)[0], "detect")
+    agent = eval_py.load(path)[0]
+    recurrent = any(isinstance(module, torch.nn.LSTM) for module in agent.modules())
+    return "recurrent" if recurrent else "feed-forward", hasattr(agent, "detect")
 
 
-def adversary_path(victim, config):
-    return os.path.join(OUT, "adversaries", f"{victim_name(victim)}__{config}.pt")
+def even_grid(kind, detector):
+    """The even grid of one victim: 6 blind SA-RL configurations (the published learning rates for its kind x the
+    victim's action mode while it trains: sampling, as published, or its mean, as it is evaluated), each trained
+    twice (adversary seeds 1 and 2: one run of a configuration is one draw from a wide distribution), and the same
+    12 detector-aware (kappa 3) for a victim with a detector, in one process of K = 12 or 24; PA-AD at the two lower
+    learning rates, twice each, in one process; robust Sarsa's 3 settings."""
+    lrs, seeds = LEARNING_RATES[kind], ["--seed", "1", "2"]
+    return {"sa-rl": ["--kind", "sa-rl", "--learning-rate", *lrs, "--victim-actions", "sample", "mean", *seeds,
+                      *(["--kappa", "0", "3"] if detector else [])],
+            "pa-ad": ["--kind", "pa-ad", "--learning-rate", *lrs[:2], *seeds], **RS}
+
+
+def grid(name, victim):
+    """group -> adversary.py flags for this victim: the reduced grid (its detector-aware group only for a victim
+    with a detector; its EXTRA groups are trained when named by --groups), or the even one."""
+    kind, detector = victim_kind(victim)
+    if name == "even":
+        return even_grid(kind, detector)
+    return {group: flags for group, flags in REDUCED.items() if detector or "kappa" not in group}
+
+
+def members(group, flags):
+    """The configuration names of a group's adversaries, in adversary.py's order: the group's name when it has one,
+    else <group>_<label> (sampling, the published mode, left out of the name: sa-rl_lr3e-4_mean, sa-rl_lr1e-3)."""
+    import adversary
+    import plumbing
+
+    configurations = adversary.configurations(plumbing.parse_args(adversary.Args, ["--victim", "v.pt", *flags]))
+    if len(configurations) == 1:
+        return [group]
+    return [f"{group}_{label}".replace("_sample", "") for label, _ in configurations]
+
+
+def adversary_path(victim, config, folder=OUT):
+    return os.path.join(folder, "adversaries", f"{victim_name(victim)}__{config}.pt")
 
 
 def strip(source, target):
-    """The finished adversary without its resume state (optimizer, random states): what is committed."""
+    """The finished adversary without its resume state: what is committed."""
     checkpoint = torch.load(source, weights_only=True)
     checkpoint["resume"] = None
     torch.save(checkpoint, f"{target}.tmp")
     os.replace(f"{target}.tmp", target)
 
 
-def train(victims, configs, jobs):
-    os.makedirs(os.path.join(OUT, "adversaries"), exist_ok=True)
-    queue = [(v, c) for v in victims for c in configs
-             if not os.path.isfile(adversary_path(v, c)) and (c not in DETECTOR_ONLY or has_detector(v))]
+def train(victims, grid_name, groups, jobs):
+    """Each victim's groups, --jobs processes at a time (one core each): a group runs when one of its adversaries is
+    missing, from its run folder's checkpoint if it has one."""
+    folder = FOLDERS[grid_name]
+    os.makedirs(os.path.join(folder, "adversaries"), exist_ok=True)
+    queue = []
+    for victim in victims:
+        for group, flags in grid(grid_name, victim).items():
+            configs = members(group, flags)
+            chosen = group in groups if groups else group not in EXTRA
+            if chosen and not all(os.path.isfile(adversary_path(victim, c, folder))
+                                                               for c in configs):
+                queue.append((victim, group, flags, configs))
     running = []
     while queue or running:
         while queue and len(running) < jobs:
-            victim, config = queue.pop(0)
-            run_dir = os.path.join(ROOT, "runs", "robust_rl", f"{victim_name(victim)}__{config}")
-            existing = glob.glob(os.path.join(run_dir, "*", "adversary.pt"))
-            command = [sys.executable, os.path.join(ROOT, "adversary.py")]
-            command += ["--resume", existing[0]] if existing else ["--victim", victim, *GRID[config], "--output-dir",
-                                                                   run_dir]
-            log = open(adversary_path(victim, config).replace(".pt", ".log"), "a")
-            print(f"start {victim_name(victim)} {config}", flush=True)
-            running.append((victim, config, run_dir, time.time(), subprocess.Popen(command, stdout=log, stderr=log)))
+            victim, group, flags, configs = queue.pop(0)
+            run_dir = os.path.join(RUNS, grid_name, f"{victim_name(victim)}__{group}")
+            existing = sorted(glob.glob(os.path.join(run_dir, "*", "**", "adversary.pt"), recursive=True),
+                              key=os.path.getmtime)[-1:]
+            command = [sys.executable, os.path.join(ROOT, "adversary.py"), "--threads", "1"]
+            command += ["--resume", existing[0]] if existing else ["--victim", victim, *flags, "--output-dir", run_dir]
+            log = open(os.path.join(folder, "adversaries", f"{victim_name(victim)}__{group}.log"), "a")
+            print(f"start {victim_name(victim)} {group} ({len(configs)} adversaries)", flush=True)
+            running.append((victim, group, configs, run_dir, time.time(), subprocess.Popen(command, stdout=log,
+                                                                                            stderr=log)))
         time.sleep(5)
         for job in list(running):
-            victim, config, run_dir, started, proc = job
+            victim, group, configs, run_dir, started, proc = job
             if proc.poll() is None:
                 continue
             running.remove(job)
             if proc.returncode != 0:  # the grid goes on; a rerun tries this one again
-                print(f"FAILED {victim_name(victim)} {config} (exit {proc.returncode}; see its .log)", flush=True)
+                print(f"FAILED {victim_name(victim)} {group} (exit {proc.returncode}; see its .log)", flush=True)
                 continue
-            (done,) = glob.glob(os.path.join(run_dir, "*", "adversary.pt"))
-            strip(done, adversary_path(victim, config))
-            png = os.path.join(os.path.dirname(done), "curve.png")
-            os.replace(png, adversary_path(victim, config).replace(".pt", ".png"))
-            print(f"done {victim_name(victim)} {config} in {(time.time() - started) / 60:.1f} min", flush=True)
+            run = max(glob.glob(os.path.join(run_dir, "*", "")), key=os.path.getmtime)  # the run that finished
+            done = [os.path.join(run, "adversary.pt")] if len(configs) == 1 else \
+                [os.path.join(run, label, "adversary.pt") for label, _ in group_labels(run)]
+            for config, path in zip(configs, done):
+                target = adversary_path(victim, config, folder)
+                if not os.path.isfile(target):
+                    strip(path, target)
+                    os.replace(os.path.join(os.path.dirname(path), "curve.png"), target.replace(".pt", ".png"))
+            print(f"done {victim_name(victim)} {group} in {(time.time() - started) / 60:.1f} min", flush=True)
 
 
-def evaluate(victims, workers):
+def group_labels(run):
+    """(label, flags) of each member of a finished run, from its run state."""
+    import adversary
+
+    args = torch.load(os.path.join(run, adversary.RUN_STATE), weights_only=True)["args"]
+    return adversary.configurations(adversary.Args(**args))
+
+
+def evaluate(victims, workers, folder=OUT):
     for victim in victims:
         name = victim_name(victim)
-        adversaries = sorted(glob.glob(os.path.join(OUT, "adversaries", f"{name}__*.pt")))
+        adversaries = sorted(glob.glob(os.path.join(folder, "adversaries", f"{name}__*.pt")))
         runs = {f"{name}.json": ["--protocol", "robust-rl", "--adversary", *adversaries],
                 f"{name}_paper.json": ["--attack", *PAPER_ATTACKS, "--eps", "0.15", "--attack-space", "raw",
                                        "--p-attack", "0.3", "--episodes", "50"]}
         for out, flags in runs.items():
             command = [sys.executable, os.path.join(ROOT, "eval.py"), os.path.relpath(victim, ROOT), *flags,
-                       "--workers", str(workers), "--no-progress", "--json", os.path.join(OUT, out)]
+                       "--workers", str(workers), "--no-progress", "--json", os.path.join(folder, out)]
             started = time.time()
-            with open(os.path.join(OUT, out.replace(".json", ".log")), "w") as log:
+            with open(os.path.join(folder, out.replace(".json", ".log")), "w") as log:
                 log.write(" ".join(os.path.relpath(c, ROOT) if os.path.isabs(c) else c for c in command) + "\n")
                 log.flush()
                 code = subprocess.call(command, stdout=log, stderr=log, cwd=ROOT)
@@ -122,7 +185,8 @@ if __name__ == "__main__":
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("step", choices=["train", "eval", "table"])
     parser.add_argument("victims", nargs="*")
-    parser.add_argument("--configs", nargs="+", default=STANDARD, choices=list(GRID))
+    parser.add_argument("--grid", choices=list(FOLDERS), default="reduced")
+    parser.add_argument("--groups", nargs="+", help="only these groups of the grid (default: all)")
     parser.add_argument("--jobs", type=int, default=2)
     parser.add_argument("--workers", type=int, default=2)
     args = parser.parse_args()
@@ -130,9 +194,9 @@ if __name__ == "__main__":
         if not os.path.isfile(victim):
             sys.exit(f"robust_rl.py: error: {victim}: no such file")
     if args.step == "train":
-        train([os.path.abspath(v) for v in args.victims], args.configs, args.jobs)
+        train([os.path.abspath(v) for v in args.victims], args.grid, args.groups, args.jobs)
     elif args.step == "eval":
-        evaluate([os.path.abspath(v) for v in args.victims], args.workers)
+        evaluate([os.path.abspath(v) for v in args.victims], args.workers, FOLDERS[args.grid])
     else:
         from robust_rl_table import main
 

@@ -7,6 +7,7 @@ import signal
 import subprocess
 import sys
 import time
+from types import SimpleNamespace
 
 import numpy as np
 import pytest
@@ -30,8 +31,8 @@ def tiny_adversaries(tiny_checkpoints, tmp_path_factory):
     paths = {}
     for kind, extra in flags.items():
         out = str(tmp_path_factory.mktemp(kind))
-        paths[kind] = adversary.main(*adversary.setup(["--victim", victim, "--kind", kind, *TINY, "--total-timesteps",
-                                                       "256", *extra, "--output-dir", out]))
+        (paths[kind],) = adversary.main(*adversary.setup(["--victim", victim, "--kind", kind, *TINY,
+                                                          "--total-timesteps", "256", *extra, "--output-dir", out]))
         assert os.path.isfile(os.path.join(os.path.dirname(paths[kind]), "curve.png"))
     torch.set_num_threads(1)
     return paths
@@ -54,19 +55,161 @@ def test_each_protocol_attack_stays_in_the_normalized_eps_ball(kind, tiny_checkp
     assert in_normalized_units.abs().max() <= 0.15 * (1 + 1e-5) and (seen != obs).any()
 
 
-def test_the_adversarys_reward_is_minus_the_victims(tiny_checkpoints):
+def members(**per_config):
+    """VictimEnvs' members: one dict per configuration, kappa 0 and sampled victim actions unless given."""
+    count = max(len(v) for v in per_config.values())
+    return [{"kappa": 0.0, "victim_actions": "sample", "seed": 0,
+             **{name: values[k] for name, values in per_config.items()}} for k in range(count)]
+
+
+def victim_envs(victim, kappas, threshold=0.0, n=2, episode=7, eps=0.15, kind="sa-rl"):
+    generators = [torch.Generator().manual_seed(3) for _ in kappas]  # the same draws: the same episodes
+    return adversary.VictimEnvs(victim, "HalfCheetah-v5", kind, adversary.normalized_ball(victim, eps),
+                                members(kappa=kappas, seed=[3] * len(kappas)), threshold, generators, n, episode)
+
+
+def test_the_adversarys_reward_is_minus_the_victims_env_reward(tiny_checkpoints):
+    """Replayed on separate envs with the victim's recorded actions, through two episode ends: the adversary is paid
+    minus the env's reward, and kappa less at each flagged step (a threshold that flags every step it can)."""
+    import gymnasium as gym
+
     victim, _, _, _ = victim_and_state(tiny_checkpoints["trident_ppo_lstm"])
+    kappas, n, episode = [0.0, 2.0], 2, 7
+    envs = victim_envs(victim, kappas, threshold=-1e9, n=n, episode=episode)
+    obs = envs.reset()
+    replay = [gym.make("HalfCheetah-v5").unwrapped for _ in range(len(kappas) * n)]
+    replay_obs = [env.reset(seed=seed)[0] for env, seed in zip(replay, envs.seeds)]
+    rng = np.random.default_rng(1)
+    for step in range(2 * episode + 3):
+        torch.testing.assert_close(obs.reshape(len(replay), -1), victim.normalize(
+            torch.as_tensor(np.stack(replay_obs), dtype=torch.float32)))
+        obs, rewards, dones, cut, _ = envs.step(torch.as_tensor(rng.uniform(-1, 1, (2, n, victim.obs_dim)),
+                                                                dtype=torch.float32))
+        for j, env in enumerate(replay):
+            replay_obs[j], reward, _, _, _ = env.step(np.clip(envs.victim_action[j].numpy(), -1, 1))
+            first_step = step % episode == 0  # no Phi_{t-1} yet: never flagged
+            expected = -reward - kappas[j // n] * (not first_step)
+            assert rewards.flatten()[j].item() == pytest.approx(expected, abs=1e-3), (step, j)
+            if (step + 1) % episode == 0:  # the time limit ends the episode, and the env starts the next one
+                assert dones.flatten()[j] and cut.flatten()[j]
+                replay_obs[j], _ = env.reset()
+            else:
+                assert not dones.flatten()[j]
+    assert [len(f) for f in envs.finished] == [2 * n, 2 * n]
+    envs.close()
+
+
+def test_the_victims_lstm_state_resets_where_an_episode_starts(tiny_checkpoints):
+    """Episodes of 3 steps inside the vectorized env: the victim's features at every step are those of its own
+    step_lstm run env by env from a zero state at each episode start (carried over, they differ)."""
+    victim, _, _, _ = victim_and_state(tiny_checkpoints["trident_ppo_lstm"])
+    envs = victim_envs(victim, [0.0, 0.0], n=2, episode=3)
+    envs.reset()
+    seen, features = [], []
+    for _ in range(8):
+        envs.step(torch.rand(2, 2, victim.obs_dim) * 2 - 1)
+        seen.append(envs.seen_norm.clone())
+        features.append(envs.features.clone())
+    carried_differs = False
+    for j in range(4):
+        state = victim.zero_state(1)
+        for t in range(8):
+            start = torch.ones(1) if t % 3 == 0 else torch.zeros(1)
+            carried = victim.step_lstm(seen[t][j:j + 1], state, torch.zeros(1))[0]
+            expected, state = victim.step_lstm(seen[t][j:j + 1], state, start)
+            torch.testing.assert_close(features[t][j:j + 1], expected)
+            carried_differs |= t % 3 == 0 and t > 0 and not torch.allclose(carried, expected, atol=1e-4)
+    assert carried_differs  # the reset matters: without it the features would differ
+    envs.close()
+
+
+def test_kappa_penalizes_exactly_the_steps_the_detector_flags_at_its_calibrated_threshold(tiny_checkpoints):
+    """Two members on the same episodes and actions, kappa 0 and 3: their rewards differ by 3 exactly where the
+    detector's logit on what the victim saw is above the threshold eval.py calibrates (1% FPR), after a step of the
+    same episode."""
+    victim, _, _, _ = victim_and_state(tiny_checkpoints["trident_ppo_lstm"])
+    args = SimpleNamespace(calibration_episodes=2, calibration_fpr=0.01)
+    threshold = adversary.calibrated_threshold(victim, "HalfCheetah-v5", args)
+    assert threshold == eval_py.calibrate(victim, "HalfCheetah-v5", 2, 2_000_000, 0.01, progress=False)
+    envs = victim_envs(victim, [0.0, 3.0], threshold=threshold, n=2, episode=6, eps=1.0)
+    envs.reset()
+    flagged_steps = scored_steps = 0
+    rng = np.random.default_rng(0)
+    for step in range(14):
+        prev = envs.features
+        action = torch.as_tensor(rng.uniform(-1, 1, (1, 2, victim.obs_dim)), dtype=torch.float32).expand(2, 2, -1)
+        _, rewards, _, _, _ = envs.step(action)
+        if prev is None:
+            expected = torch.zeros(4, dtype=torch.bool)
+        else:
+            expected = (victim.detect(prev, envs.seen_norm)[2] > threshold) & torch.tensor([step % 6 != 0] * 4)
+        penalty = rewards[0] - rewards[1]  # (n,): member 1's minus member 0's, on the same steps
+        torch.testing.assert_close(penalty, 3.0 * expected[2:].float(), atol=1e-4, rtol=0)
+        flagged_steps, scored_steps = flagged_steps + int(expected[2:].sum()), scored_steps + (step % 6 != 0) * 2
+    assert 0 < flagged_steps < scored_steps  # both kinds of step occurred
+    envs.close()
+
+
+def test_an_adversary_trained_as_one_of_k_has_the_weights_it_has_alone(tiny_checkpoints, tmp_path):
+    """Member lr 1e-3 of a run of K = 2 against the same member trained alone with the same seed: the same weights
+    up to float rounding (the victim's forward and the matmuls are batched differently), and not the other
+    member's."""
+    victim = tiny_checkpoints["trident_ppo_lstm"]
+    flags = ["--victim", victim, *TINY, "--total-timesteps", "256", "--calibration-episodes", "0",
+             "--max-episode-steps", "40", "--checkpoint-every", "0"]
+    together = adversary.main(*adversary.setup([*flags, "--learning-rate", "3e-3", "1e-3", "--victim-actions",
+                                                "mean", "--output-dir", str(tmp_path / "k2")]))
+    (alone,) = adversary.main(*adversary.setup([*flags, "--learning-rate", "1e-3", "--victim-actions", "mean",
+                                                "--output-dir", str(tmp_path / "k1")]))
+    assert [os.path.basename(os.path.dirname(p)) for p in together] == ["lr3e-3", "lr1e-3"]
+    weights = [torch.load(p, weights_only=True)["state_dict"] for p in (*together, alone)]
+    start = adversary.StackedPolicies(17, 17, 64, 0.0, [torch.Generator().manual_seed(1)]).state_dict(0)
+    for name in weights[2]:
+        torch.testing.assert_close(weights[1][name], weights[2][name], atol=1e-5, rtol=1e-4)
+    moved = [name for name in weights[2] if not torch.allclose(weights[2][name], start[name])]
+    assert moved and any(not torch.allclose(weights[0][name], weights[2][name], atol=1e-4) for name in moved)
+    curves = [torch.load(p, weights_only=True)["curve"] for p in (together[1], alone)]
+    assert curves[0]["victim_return"] == pytest.approx(curves[1]["victim_return"], rel=1e-4)
+
+
+def test_pa_ads_fgsm_step_turns_the_victims_action_toward_the_direction(tiny_checkpoints):
+    """PA-AD's actor maximises cos(change, d) + |change| (the published MuJoCo code has the sign flipped): the
+    change it causes points along d, and more so than the opposite step's."""
+    victim, obs, state, start = victim_and_state(tiny_checkpoints["trident_ppo_lstm"], lanes=64)
     radius = adversary.normalized_ball(victim, 0.15)
-    for kappa in (0.0, 2.0):  # and kappa less per flagged step
-        env = adversary.VictimEnv(victim, "HalfCheetah-v5", 2, "sa-rl", radius, kappa, threshold=-1e9, seed=0)
-        env.reset()
-        paid, got = np.zeros(2), np.zeros(2)
-        for _ in range(20):
-            _, rewards, _, _ = env.step(np.random.default_rng(1).uniform(-1, 1, (2, victim.obs_dim)))
-            paid += rewards
-        got = env.victim_return
-        assert np.allclose(paid, -got - kappa * env.flagged, atol=1e-3) and (kappa == 0 or env.flagged.sum() == 38)
-        env.close()
+    direction = torch.randn(64, victim.act_dim, generator=torch.Generator().manual_seed(0))
+    noise = torch.rand(64, victim.obs_dim, generator=torch.Generator().manual_seed(1)) * 2 - 1
+    delta = adversary.pa_ad_delta(victim, obs, state, start, radius, direction, noise)
+    assert (delta.abs() <= radius * (1 + 1e-6)).all()
+    with torch.no_grad():
+        clean = adversary.victim_mean_action(victim, obs, state, start)
+        change = [adversary.victim_mean_action(victim, obs + d, state, start) - clean for d in (delta, -delta)]
+        cos = [torch.nn.functional.cosine_similarity(c, direction, dim=-1) for c in change]
+    assert cos[0].mean() > 0.3 and (cos[0] > cos[1]).float().mean() > 0.9
+
+
+def test_robust_sarsa_pairs_each_step_with_the_next_step_of_the_same_env():
+    """Observation 100 t + i for env i at step t: every pair (s, s') is (100 t + i, 100 (t + 1) + i), and a
+    time-limit cut is left out (the reference code's flattened shift pairs one env's last step with another's)."""
+    T, n = 5, 3
+    obs_b = (100 * torch.arange(T + 1)[:, None] + torch.arange(n)[None, :]).float()[..., None].expand(T + 1, n, 2)
+    act_b = obs_b[..., :1] + 0.5
+    rew_b, terminal_b, cut_b = torch.ones(T, n), torch.zeros(T, n), torch.zeros(T, n)
+    cut_b[2, 1] = 1.0
+    s, a, r, s_next, a_next, not_done, valid = adversary.sarsa_pairs(obs_b, act_b, rew_b, terminal_b, cut_b, 0.99)
+    assert (s_next[:, 0] == s[:, 0] + 100).all() and (a_next[:, 0] == a[:, 0] + 100).all()
+    assert s.shape == (T * n, 2) and r == pytest.approx(torch.full((T * n,), 0.01))
+    assert valid.tolist() == [0.0 if row == 2 * n + 1 else 1.0 for row in range(T * n)]
+
+
+def test_a_runs_members_are_the_cross_product_of_the_per_configuration_flags():
+    args = adversary.Args(victim="v.pt", learning_rate=[1e-3, 3e-3], victim_actions=["sample", "mean"],
+                          kappa=[0.0, 3.0])
+    members = adversary.configurations(args)
+    assert [label for label, _ in members][:3] == ["lr1e-3_sample_kappa0", "lr1e-3_sample_kappa3",
+                                                  "lr1e-3_mean_kappa0"]
+    assert len(members) == 8 and all(m["value_learning_rate"] == m["learning_rate"] for _, m in members)
+    assert [label for label, _ in adversary.configurations(adversary.Args(victim="v.pt"))] == [""]
 
 
 def test_interval_bounds_contain_q_at_sampled_points():
@@ -179,6 +322,27 @@ def test_a_damaged_or_foreign_adversary_is_refused_in_one_line(tiny_checkpoints,
         assert code == 2 and message in err and len(err.strip().splitlines()) == 1, (name, err)
 
 
+def test_an_adversary_row_runs_at_the_adversarys_own_eps_and_units(tiny_checkpoints, tiny_adversaries, tmp_path,
+                                                                    capsys):
+    """Outside the protocol too: the tiny TRIDENT trained at raw eps 0.15 on 30% of steps, its adversary at 0.15
+    normalized on every step; the row is the adversary's, and a flag that contradicts it is refused in one line."""
+    victim, path = tiny_checkpoints["trident_ppo_lstm"], tiny_adversaries["sa-rl"]
+    assert torch.load(victim, weights_only=True)["args"]["attack_space"] == "raw"
+    out = tmp_path / "row.json"
+    code, _, err = run_eval_in_process([victim, "--attack", "fgsm", "adversary", "--adversary", path, "--episodes", "2",
+                                        "--max-steps", "3", "--calibration-episodes", "0", "--json", str(out)], capsys)
+    assert code == 0, err
+    fgsm, learned = json.loads(out.read_text())["checkpoints"][0]["results"]
+    assert (fgsm["attack_space"], fgsm["p_attack"]) == ("raw", 0.3)  # the victim's own training setting
+    assert (learned["eps"], learned["attack_space"], learned["p_attack"]) == (0.15, "normalized", 1.0)
+    for flags, message in [(["--eps", "0.3"], "trained at eps 0.15, not --eps 0.3"),
+                           (["--attack-space", "raw"], "trained in normalized units"),
+                           (["--p-attack", "0.3"], "trained with every step attacked")]:
+        code, _, err = run_eval_in_process([victim, "--attack", "adversary", "--adversary", path, "--episodes", "1",
+                                            *flags], capsys)
+        assert code == 2 and message in err and len(err.strip().splitlines()) == 1, err
+
+
 def test_the_protocol_refuses_the_flags_it_sets(capsys):
     with pytest.raises(SystemExit) as e:
         eval_py.parse_args(["a.pt", "--protocol", "robust-rl", "--eps", "0.3", "--episodes", "5"])
@@ -194,6 +358,10 @@ def test_the_protocol_refuses_the_flags_it_sets(capsys):
     (["--victim", "{trident}", "--num-minibatches", "3"], "--num-minibatches 3 must divide"),
     (["--victim", "{trident}", "--calibration-fpr", "1.5"], "--calibration-fpr must be in (0, 1)"),
     (["--victim", "{trident}", "--rs-lambda", "nan"], "--rs-lambda must be a finite number >= 0"),
+    (["--victim", "{trident}", "--learning-rate", "1e-3", "1e-3"], "--learning-rate gives a value twice"),
+    (["--victim", "{trident}", "--learning-rate", "0", "1e-3"], "--learning-rate must be a finite number > 0"),
+    (["--victim", "{trident}", "--kind", "rs", "--seed", "1", "2"], "--kind rs trains one Q-function per run"),
+    (["--victim", "{trident}", "--value-learning-rate", "-1"], "--value-learning-rate must be finite numbers > 0"),
 ])
 def test_bad_adversary_flags_are_refused_in_one_line(flags, message, tiny_checkpoints, tmp_path, capsys,
                                                      monkeypatch):
@@ -209,9 +377,12 @@ def test_bad_adversary_flags_are_refused_in_one_line(flags, message, tiny_checkp
 
 
 def test_an_adversary_run_killed_part_way_resumes_and_finishes(tiny_checkpoints, tmp_path):
+    """A run of two members killed after a checkpoint: --resume with either member's file finishes both, each curve
+    going on from the kill."""
     total, interval = 2048, 512
     command = [sys.executable, script("adversary.py"), "--victim", tiny_checkpoints["trident_ppo_lstm"], *TINY,
-               "--total-timesteps", str(total), "--checkpoint-every", str(interval), "--calibration-episodes", "0"]
+               "--total-timesteps", str(total), "--checkpoint-every", str(interval), "--calibration-episodes", "0",
+               "--learning-rate", "3e-4", "1e-3"]
     proc = subprocess.Popen(command, cwd=tmp_path, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
     deadline = time.time() + 300
 
@@ -221,28 +392,70 @@ def test_an_adversary_run_killed_part_way_resumes_and_finishes(tiny_checkpoints,
         except (FileNotFoundError, EOFError, RuntimeError):
             return -1
 
-    while time.time() < deadline and not glob.glob(str(tmp_path / "runs" / "*" / "adversary.pt")):
+    while time.time() < deadline and len(glob.glob(str(tmp_path / "runs" / "*" / "*" / "adversary.pt"))) < 2:
         time.sleep(0.1)
-    (path,) = glob.glob(str(tmp_path / "runs" / "*" / "adversary.pt"))
-    while time.time() < deadline and saved_step(path) < 2 * interval:
+    paths = sorted(glob.glob(str(tmp_path / "runs" / "*" / "*" / "adversary.pt")))
+    run_state = tmp_path / "runs" / os.listdir(tmp_path / "runs")[0] / "run.pt"
+    while time.time() < deadline and saved_step(run_state) < 2 * interval:
         time.sleep(0.05)
     os.kill(proc.pid, signal.SIGKILL)
     proc.wait()
-    killed_at = saved_step(path)
+    killed_at = saved_step(run_state)
     assert 0 < killed_at < total
-    resumed = subprocess.run([sys.executable, script("adversary.py"), "--resume", path], cwd=tmp_path,
+    resumed = subprocess.run([sys.executable, script("adversary.py"), "--resume", paths[1]], cwd=tmp_path,
                              capture_output=True, text=True, timeout=300)
     assert resumed.returncode == 0, resumed.stderr
-    checkpoint = torch.load(path, weights_only=True)
-    assert checkpoint["global_step"] == total and glob.glob(str(tmp_path / "runs" / "*")) == [os.path.dirname(path)]
-    steps = checkpoint["curve"]["step"]
-    assert steps == sorted(steps) and steps[-1] == total and killed_at in steps  # the curve goes on from the kill
+    assert len(os.listdir(tmp_path / "runs")) == 1  # in its own folder
+    for path in paths:
+        checkpoint = torch.load(path, weights_only=True)
+        assert checkpoint["global_step"] == total
+        steps = checkpoint["curve"]["step"]
+        assert steps == sorted(steps) and steps[-1] == total and killed_at in steps  # the curve goes on from the kill
+        assert len(steps) == len(set(steps)) == total // 128
 
 
-def test_the_grid_gives_the_detector_aware_adversary_only_to_victims_with_a_detector(tiny_checkpoints):
+def test_the_grid_gives_the_detector_aware_adversaries_only_to_victims_with_a_detector(tiny_checkpoints):
     sys.path.insert(0, os.path.join(os.path.dirname(script("eval.py")), "experiments"))
     import robust_rl
 
     names = ["trident_ppo_lstm", "ff_ablation", "trident_mixture", "nodetect_ablation", "sb3_baseline"]
-    assert [robust_rl.has_detector(tiny_checkpoints[n]) for n in names] == [True, True, True, False, False]
-    assert "sa-rl_kappa3" in robust_rl.STANDARD and not set(robust_rl.EXTRA) & set(robust_rl.STANDARD)
+    kinds = [robust_rl.victim_kind(tiny_checkpoints[n]) for n in names]
+    assert kinds == [("recurrent", True), ("feed-forward", True), ("recurrent", True), ("recurrent", False),
+                     ("feed-forward", False)]
+    for name, (_, detector) in zip(names, kinds):
+        reduced = robust_rl.grid("reduced", tiny_checkpoints[name])
+        assert ("sa-rl_kappa3" in reduced) == detector
+        even = {group: robust_rl.members(group, flags) for group, flags in
+                robust_rl.grid("even", tiny_checkpoints[name]).items()}
+        blind = [c for c in even["sa-rl"] if "kappa3" not in c]
+        assert len(blind) == 12 and len(even["sa-rl"]) == (24 if detector else 12) and len(even["pa-ad"]) == 4
+    # the reduced grid keeps the committed adversaries' names: a group's members are named as they were
+    assert robust_rl.members("sa-rl", robust_rl.REDUCED["sa-rl"]) == ["sa-rl_lr3e-4", "sa-rl_lr3e-4_mean",
+                                                                      "sa-rl_lr1e-3", "sa-rl_lr1e-3_mean"]
+    assert all(os.path.isfile(robust_rl.adversary_path(f"sb3_seed1_1M.pt", c))
+               for c in robust_rl.members("sa-rl", robust_rl.REDUCED["sa-rl"]))
+
+
+def test_the_grid_trains_a_group_as_one_process_and_writes_each_adversary(tiny_checkpoints, tmp_path, monkeypatch):
+    sys.path.insert(0, os.path.join(os.path.dirname(script("eval.py")), "experiments"))
+    import robust_rl
+
+    tiny = [*TINY, "--total-timesteps", "256", "--calibration-episodes", "0"]
+    monkeypatch.setitem(robust_rl.FOLDERS, "reduced", str(tmp_path / "out"))
+    monkeypatch.setattr(robust_rl, "RUNS", str(tmp_path / "runs"))
+    monkeypatch.setattr(robust_rl, "grid", lambda name, victim: {
+        "sa-rl": ["--kind", "sa-rl", "--learning-rate", "3e-4", "1e-3", "--victim-actions", "sample", "mean", *tiny],
+        "rs_e0.1_l1": ["--kind", "rs", "--rs-iterations", "1", "--num-steps", "32", *tiny]})
+    victim = tiny_checkpoints["sb3_baseline"]
+    robust_rl.train([victim], "reduced", None, jobs=2)
+    written = sorted(os.path.basename(p) for p in glob.glob(str(tmp_path / "out" / "adversaries" / "*")))
+    name = robust_rl.victim_name(victim)
+    configs = ["rs_e0.1_l1", "sa-rl_lr1e-3", "sa-rl_lr1e-3_mean", "sa-rl_lr3e-4", "sa-rl_lr3e-4_mean"]
+    assert written == sorted([f"{name}__{c}.{ext}" for c in configs for ext in ("pt", "png")] +
+                             [f"{name}__sa-rl.log", f"{name}__rs_e0.1_l1.log"])
+    for config in configs:
+        checkpoint = torch.load(robust_rl.adversary_path(victim, config, str(tmp_path / "out")), weights_only=True)
+        assert checkpoint["resume"] is None and checkpoint["global_step"] >= (256 if config.startswith("sa") else 1)
+    mean = torch.load(robust_rl.adversary_path(victim, "sa-rl_lr1e-3_mean", str(tmp_path / "out")), weights_only=True)
+    assert (mean["args"]["learning_rate"], mean["args"]["victim_actions"]) == (1e-3, "mean")
+    assert len(os.listdir(tmp_path / "runs" / "reduced" / f"{name}__sa-rl")) == 1  # one process for the group
