@@ -43,11 +43,13 @@ def parse_args(Args, argv=None):
 # Every flag a script may have, with its range; check_args checks those the script's Args has.
 AT_LEAST_ONE = ("num_envs", "num_steps", "seq_len", "num_minibatches", "update_epochs", "hidden", "threads",
                 "attack_steps", "rs_iterations", "agent_iterations", "adv_hidden", "adv_update_epochs",
-                "adv_num_minibatches")
-POSITIVE = ("learning_rate", "max_grad_norm", "clip_coef", "adv_learning_rate")
+                "adv_num_minibatches", "sa_steps")
+POSITIVE = ("learning_rate", "max_grad_norm", "clip_coef", "adv_learning_rate", "adv_value_learning_rate",
+            "adv_clip_coef")
 NON_NEGATIVE = ("eps", "ent_coef", "vf_coef", "lambda_d", "pred_coef", "focal_gamma", "kappa", "noise_std", "rs_eps",
-                "rs_lambda", "adversary_iterations")
-UNIT_INTERVAL = ("p_attack", "noise_prob", "gamma", "gae_lambda", "focal_alpha", "adv_share", "eps_warmup")
+                "rs_lambda", "adversary_iterations", "adv_ent_coef", "sa_kappa")
+UNIT_INTERVAL = ("p_attack", "noise_prob", "gamma", "gae_lambda", "focal_alpha", "adv_share", "eps_warmup",
+                 "clean_share")
 
 
 def check_args(args):

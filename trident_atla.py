@@ -1,9 +1,12 @@
-# TRIDENT trained against a learned adversary as well as the mixture (ATLA, Zhang et al. 2021, on TRIDENT): an
-# SA-RL adversary (an MLP policy on the clean normalized observation, perturbation eps * sqrt(Var[s]) *
-# hardtanh(a), reward minus the agent's) attacks every step of a share of the episodes (--adv-share) and is
-# trained by PPO in phases that alternate with the agent's (--agent-iterations, --adversary-iterations); the other
-# episodes get trident_mixture.py's mixture at --p-attack. The detector labels every perturbed step, the learned
-# adversary's too. A copy of trident_mixture.py changed only there: `diff` the two files to see it.
+# TRIDENT trained by ATLA's recipe (Zhang et al. 2021, "Robust RL on State Observations with Learned Optimal
+# Adversary"), with the SA regularizer (Zhang et al. 2020) and the detector kept: an SA-RL adversary (an MLP policy
+# on the clean normalized observation, perturbation eps * sqrt(Var[s]) * hardtanh(a), reward minus the agent's) is
+# trained by PPO at the published settings in phases that alternate 1:1 with the agent's; in the agent's phases it
+# attacks every step of the attacked episodes (--adv-share of them; the others get trident_mixture.py's mixture at
+# --p-attack), and --clean-share of the episodes are clean, which the detector needs. The agent's loss adds
+# sa_kappa * max over the eps ball (SGLD) of sum(((mu(s_hat) - mu(s)) / sigma)^2), along whole TBPTT sequences. The
+# detector labels every perturbed step, the learned adversary's too. The co-trained adversary is written beside
+# the agent as adversary.pt, which eval.py --adversary scores. A copy of trident_mixture.py changed only there.
 import math
 import os
 import random
@@ -58,8 +61,8 @@ class Args:
     # Algorithm specific arguments
     env_id: str = "HalfCheetah-v5"
     """the id of the environment"""
-    total_timesteps: int = 3_000_000
-    """total environment steps of the experiment, the adversary's phases included (2:1 gives the agent 2M)"""
+    total_timesteps: int = 10_000_000
+    """total environment steps of the experiment, the adversary's phases included (ATLA's 5M for the agent at 1:1)"""
     learning_rate: float = 3e-4
     """the learning rate of the optimizer (alpha)"""
     anneal_lr: bool = True
@@ -123,7 +126,8 @@ class Args:
     detector's logit under 0). pgd and mad take k steps of eps/k from a uniform start in the ball and keep the last
     iterate (eval.py's up to commit 004144c), weaker than eval.py's pgd now (docs/detector.md)"""
     eps_range: Optional[Tuple[float, float]] = None
-    """each attacked step draws its eps uniformly from [low, high] (paper 8.2); none: always --eps"""
+    """each step the mixture attacks draws its eps uniformly from [low, high] (paper 8.2); none: always --eps (the
+    learned adversary's is always --eps)"""
     attack_steps: int = 10
     """k, the steps of pgd and mad (step size eps/k)"""
     noise_prob: float = 0.3
@@ -133,27 +137,43 @@ class Args:
     kappa: float = 1.0
     """adaptive: weight of the detector penalty, maximise -V - kappa * max(0, logit), as eval.py's"""
 
-    # the learned adversary (ATLA)
-    adv_share: float = 0.5
-    """probability that an episode is attacked at every step by the learned adversary (in the agent's phases; its
-    own phases attack every episode); the other episodes get the mixture at --p-attack"""
-    agent_iterations: int = 2
+    # the learned adversary (ATLA; the defaults are config_halfcheetah_atla_lstm_sappo.json's)
+    clean_share: float = 0.2
+    """probability that an episode of the agent's phases is not attacked at all: the detector's clean steps"""
+    adv_share: float = 1.0
+    """probability that another episode of the agent's phases is attacked at every step by the learned adversary
+    (1.0: ATLA's; its own phases attack every episode); the rest get the mixture at --p-attack"""
+    agent_iterations: int = 1
     """iterations of each agent phase (the agent learns, the adversary is fixed)"""
     adversary_iterations: int = 1
     """iterations of each adversary phase (the adversary learns on every env, the agent is fixed); their env steps
     count in --total-timesteps"""
-    eps_warmup: float = 0.1
+    eps_warmup: float = 0.75
     """the share of the iterations over which every attack's eps grows linearly from 0 to its value (0: none)"""
     adv_hidden: int = 64
     """width of the adversary's two tanh layers (policy and value), as SB3's MlpPolicy and adversary.py"""
     adv_log_std_init: float = 0.0
     """initial log-std of the adversary's actions"""
-    adv_learning_rate: float = 3e-4
-    """the adversary's Adam learning rate (not annealed)"""
+    adv_learning_rate: float = 1e-2
+    """the adversary's Adam learning rate of its policy (not annealed)"""
+    adv_value_learning_rate: float = 3e-4
+    """the adversary's Adam learning rate of its value network"""
+    adv_ent_coef: float = 1e-3
+    """the adversary's PPO entropy bonus"""
+    adv_clip_coef: float = 0.2
+    """the adversary's PPO surrogate clipping"""
     adv_update_epochs: int = 10
     """the adversary's PPO epochs per phase iteration"""
-    adv_num_minibatches: int = 4
-    """the adversary's PPO minibatches (of single steps: it has no memory)"""
+    adv_num_minibatches: int = 32
+    """the adversary's PPO minibatches (of single steps: it has no memory): 320 Adam steps per 2048, as adversary.py"""
+    adv_agent_phase_actions: Literal["mean", "sample"] = "mean"
+    """how the adversary acts in the agent's phases: its mean (as eval.py scores it) or a sample (as it trains)"""
+
+    # the SA regularizer (SA-PPO)
+    sa_kappa: float = 0.03
+    """weight of the SA regularizer (0: off)"""
+    sa_steps: int = 2
+    """SGLD steps of the regularizer's inner maximization, each eps/sa_steps, in normalized units"""
 
     # to be filled in runtime
     batch_size: int = 0
@@ -379,11 +399,11 @@ def perturb(agent, obs_raw, lstm_state, episode_start, radius, kinds, steps, rng
 
 @torch.no_grad()
 def rollout_step(agent, obs_raw, lstm_state, episode_start, attack_mask, attack_kind, attack_eps, noise_mask, args,
-                 rng, prev_features, learned_mask, learned_direction):
+                 rng, prev_features, learned_mask, learned_direction, learned_eps):
     """Alg. 1 l.5-10 for every env at once, under the mixture and the learned adversary. attack_mask (B,) bool;
-    attack_kind (B,) indices into args.attacks; attack_eps (B,); noise_mask (B,) bool: sensor noise on the steps
-    not attacked; learned_mask (B,) bool: the envs the learned adversary attacks instead, by
-    learned_direction (B, obs_dim), its hardtanh(a);
+    attack_kind (B,) indices into args.attacks; attack_eps (B,), the mixture's; noise_mask (B,) bool: sensor noise
+    on the steps not attacked; learned_mask (B,) bool: the envs the learned adversary attacks instead, by
+    learned_direction (B, obs_dim), its hardtanh(a), at learned_eps (a float: --eps, as warmed up);
     prev_features (B, d_h): Phi_{t-1}, for the adaptive attack's detector. Returns what the rollout stores, in this
     order: seen_norm (B, obs_dim), the normalized observation the agent saw; clean_norm, the normalized clean one
     (the predictor's target); Phi_t (B, d_h); the new LSTM state; a_t (B, act_dim); y_t (B,), attacked or not."""
@@ -394,7 +414,8 @@ def rollout_step(agent, obs_raw, lstm_state, episode_start, attack_mask, attack_
     radius = attack_eps[:, None] * unit  # (B, obs_dim), raw units
     obs_seen = perturb(agent, obs_raw, lstm_state, episode_start, radius, kinds, args.attack_steps, rng,
                        prev_features, args.kappa)  # l.6-9
-    obs_seen = torch.where(learned_mask[:, None], obs_raw + radius * learned_direction, obs_seen)  # s + eps hardtanh(a)
+    learned = obs_raw + learned_eps * unit * learned_direction  # s + eps hardtanh(a)
+    obs_seen = torch.where(learned_mask[:, None], learned, obs_seen)
     seen_norm, clean_norm = agent.normalize(obs_seen), agent.normalize(obs_raw)
     attacked = (seen_norm != clean_norm).any(1)  # y_t = 1 where the agent saw a perturbation, not where one was tried
     noisy = (noise_mask & ~attack_mask & ~learned_mask).nonzero().squeeze(1)
@@ -472,26 +493,79 @@ def evaluate_sequences(agent, unroll, obs_norm, starts, actions, init_state):
     return features, dist.log_prob(actions).sum(-1), dist.entropy().sum(-1), agent.get_value(features)
 
 
+def sgld_delta(agent, obs_norm, starts, init_state, clean_mean, eps, steps):
+    """SA-PPO's inner maximization along whole TBPTT sequences (T, B, obs_dim), in normalized units: a delta with
+    |delta_t| <= eps that raises sum_i ((mu(s + delta)_t,i - mu(s)_t,i) / sigma_i)^2, each step's delta also entering
+    the LSTM; `steps` SGLD steps of eps/steps (signed ascent with SA-PPO's tiny noise, projected back on the ball)
+    from a uniform start of one step. clean_mean: mu(s), held fixed."""
+    step = eps / steps
+    sigma = agent.actor_logstd.exp().detach()
+    delta = (torch.rand_like(obs_norm) * 2 - 1) * step
+    for _ in range(steps):
+        x = (obs_norm + delta).requires_grad_(True)
+        gap = ((agent.action_dist(agent.unroll(x, starts, init_state)).mean - clean_mean) / sigma) ** 2
+        (grad,) = torch.autograd.grad(gap.sum(), x)
+        noise = torch.randn_like(grad) * math.sqrt(2 * step) * 1e-5  # SGLD's noise at SA-PPO's temperature
+        delta = (delta + step * (grad + noise).sign()).clamp(-eps, eps)
+    return delta.detach()
+
+
+def sa_regularizer(agent, obs_norm, starts, init_state, clean_mean, eps, steps):
+    """The SA regularizer: sum_i ((mu(s + delta) - mu(s)) / sigma)^2 at sgld_delta's delta, its mean over (T, B)."""
+    delta = sgld_delta(agent, obs_norm, starts, init_state, clean_mean, eps, steps)
+    mean = agent.action_dist(agent.unroll(obs_norm + delta, starts, init_state)).mean
+    return (((mean - clean_mean) / agent.actor_logstd.exp().detach()) ** 2).sum(-1).mean()
+
+
+def adversary_gae(agent_rewards, bootstrap, values, starts, next_value, next_start, args):
+    """The adversary's advantages and returns (ATLA): its reward is minus the agent's, plus its own bootstrap
+    gamma V_adv(final_obs) where a time limit cut an episode. (num_steps, num_envs) each."""
+    return compute_gae(-agent_rewards + bootstrap, values, starts, next_value, next_start, args.gamma, args.gae_lambda)
+
+
 def adversary_update(adversary, optimizer, obs, actions, logprobs, advantages, returns, args):
-    """CleanRL's PPO on the adversary's steps of one iteration, flat (N, ...): clipped surrogate and value loss (no
-    entropy bonus, no value clipping: SB3's defaults, as adversary.py trains with). Returns the last losses."""
+    """SB3's PPO, as adversary.py runs it, on the adversary's steps of one iteration, flat (N, ...): clipped
+    surrogate, entropy bonus, value loss (no value clipping), advantages normalized per minibatch, the gradient
+    clipped to --max-grad-norm. Returns the last losses."""
     inds = np.arange(obs.shape[0])
     minibatch = obs.shape[0] // args.adv_num_minibatches
     for epoch in range(args.adv_update_epochs):
         np.random.shuffle(inds)
-        for start in range(0, obs.shape[0], minibatch):
+        for start in range(0, minibatch * args.adv_num_minibatches, minibatch):
             mb = inds[start : start + minibatch]
-            ratio = (adversary.dist(obs[mb]).log_prob(actions[mb]).sum(-1) - logprobs[mb]).clamp(max=20.0).exp()
+            dist = adversary.dist(obs[mb])
+            ratio = (dist.log_prob(actions[mb]).sum(-1) - logprobs[mb]).clamp(max=20.0).exp()
             mb_advantages = (advantages[mb] - advantages[mb].mean()) / (advantages[mb].std() + 1e-8)
-            pg_loss = torch.max(-mb_advantages * ratio,
-                                -mb_advantages * torch.clamp(ratio, 1 - args.clip_coef, 1 + args.clip_coef)).mean()
+            pg_loss = torch.max(-mb_advantages * ratio, -mb_advantages * torch.clamp(
+                ratio, 1 - args.adv_clip_coef, 1 + args.adv_clip_coef)).mean()
             v_loss = 0.5 * ((adversary.get_value(obs[mb]) - returns[mb]) ** 2).mean()
-            loss = pg_loss + args.vf_coef * v_loss
+            loss = pg_loss - args.adv_ent_coef * dist.entropy().sum(-1).mean() + args.vf_coef * v_loss
             optimizer.zero_grad()
             loss.backward()
             nn.utils.clip_grad_norm_(adversary.parameters(), args.max_grad_norm)
             optimizer.step()
     return pg_loss.item(), v_loss.item()
+
+
+def save_adversary(path, adversary, args, victim_path, obs_dim, act_dim, global_step, curve):
+    """The co-trained adversary as adversary.py writes one (SB3's MlpPolicy names), so that eval.py --adversary
+    scores it against the agent it was trained with (atomic, as every checkpoint here)."""
+    w = {k: v.detach().cpu().clone() for k, v in adversary.state_dict().items()}
+    state_dict = {"log_std": w["actor_logstd"][0], "action_net.weight": w["actor_mean.4.weight"],
+                  "action_net.bias": w["actor_mean.4.bias"], "value_net.weight": w["critic.4.weight"],
+                  "value_net.bias": w["critic.4.bias"]}
+    for net, ours in (("policy_net", "actor_mean"), ("value_net", "critic")):
+        for i in (0, 2):
+            state_dict[f"mlp_extractor.{net}.{i}.weight"] = w[f"{ours}.{i}.weight"]
+            state_dict[f"mlp_extractor.{net}.{i}.bias"] = w[f"{ours}.{i}.bias"]
+    plumbing.atomic_save({
+        "algo": "adversary", "kind": "sa-rl", "args": {"co_trained_by": ALGO, **vars(args)},
+        "victim": {"path": victim_path, "sha256": None, "algo": ALGO, "env_id": args.env_id, "obs_dim": obs_dim,
+                   "act_dim": act_dim},
+        "eps": args.eps, "attack_space": args.attack_space, "kappa": 0.0, "threshold": None, "obs_dim": obs_dim,
+        "out_dim": obs_dim, "hidden": args.adv_hidden, "state_dict": state_dict, "curve": curve,
+        "global_step": int(global_step), "resume": None, "versions": plumbing.versions(),
+    }, path)
 
 
 def load_agent(path):
@@ -531,8 +605,11 @@ if __name__ == "__main__":
     with torch.random.fork_rng():  # the adversary has its own seed and random stream: the agent's are the mixture's
         torch.manual_seed(args.seed + 1)
         adversary = Adversary(obs_dim, args.adv_hidden, args.adv_log_std_init).to(device)
-    adv_optimizer = torch.optim.Adam(adversary.parameters(), lr=args.adv_learning_rate, eps=1e-5)
+    adv_optimizer = torch.optim.Adam([  # the policy's and the value's step sizes, as ATLA's two optimizers
+        {"params": [*adversary.actor_mean.parameters(), adversary.actor_logstd], "lr": args.adv_learning_rate},
+        {"params": adversary.critic.parameters(), "lr": args.adv_value_learning_rate}], eps=1e-5)
     adv_generator = torch.Generator(device=device).manual_seed(args.seed + 1)  # the adversary's action noise
+    adversary_curve = {"step": [], "return_under_adversary": [], "clean_return": []}  # logged per iteration
     global_step, start_iteration = 0, 1
     if resumed:  # the agent, optimizer, normalizers and random states where the checkpoint left them
         global_step, start_iteration = plumbing.restore_training(args.resume, resumed, agent, optimizer, envs,
@@ -541,6 +618,7 @@ if __name__ == "__main__":
             adversary.load_state_dict(resumed["resume"]["adversary"])
             adv_optimizer.load_state_dict(resumed["resume"]["adversary_optimizer"])
             adv_generator.set_state(resumed["resume"]["adversary_rng"])
+            adversary_curve = resumed["resume"].get("adversary_curve", adversary_curve)
         except (KeyError, ValueError, TypeError, RuntimeError) as e:
             plumbing.fail(f"--resume {args.resume}: holds no adversary that fits ({type(e).__name__})")
     # The unroll the update runs: Agent.unroll, or accel/'s fused one where it gives the same numbers on this agent
@@ -566,7 +644,9 @@ if __name__ == "__main__":
     adv_actions = torch.zeros((args.num_steps, args.num_envs, obs_dim), device=device)
     adv_logprobs = torch.zeros((args.num_steps, args.num_envs), device=device)
     adv_values = torch.zeros((args.num_steps, args.num_envs), device=device)
-    adv_rewards = torch.zeros((args.num_steps, args.num_envs), device=device)
+    agent_rewards = torch.zeros((args.num_steps, args.num_envs), device=device)  # the agent's, before its bootstrap
+    adv_bootstrap = torch.zeros((args.num_steps, args.num_envs), device=device)  # gamma V_adv(final_obs) at a cut
+    adv_steps = torch.zeros((args.num_steps, args.num_envs), dtype=torch.bool, device=device)  # the steps it attacked
 
     def to_sequences(x):  # (num_steps, num_envs, ...) -> (seq_len, num_sequences, ...); env e chunk k: k * num_envs + e
         x = x.reshape(num_chunks, args.seq_len, args.num_envs, *x.shape[2:]).transpose(0, 1)
@@ -581,8 +661,10 @@ if __name__ == "__main__":
     next_start = torch.ones(args.num_envs, device=device)
     lstm_state = agent.zero_state(args.num_envs)  # h_0 = 0 (Alg. 1 l.3)
     prev_features = torch.zeros(args.num_envs, args.hidden, device=device)  # Phi_{t-1} at the first step
-    episodic_returns, adversary_returns = [], []  # of the agent's phases, of the adversary's
+    episodic_returns, adversary_returns = [], []  # the mixture's and the clean episodes, the learned adversary's
     learned_episode = torch.zeros(args.num_envs, dtype=torch.bool, device=device)  # the learned adversary's envs
+    clean_episode = torch.zeros(args.num_envs, dtype=torch.bool, device=device)  # the envs no attack touches
+    clean_returns = []
 
     for iteration in range(start_iteration, args.num_iterations + 1):  # Alg. 1 l.2
         if args.anneal_lr:
@@ -608,47 +690,60 @@ if __name__ == "__main__":
             noise_mask = torch.from_numpy(attack_rng.random(args.num_envs) < args.noise_prob) if args.noise_prob > 0 \
                 else torch.zeros(args.num_envs, dtype=torch.bool)
             attack_eps, noise_mask = attack_eps.to(device) * eps_scale, noise_mask.to(device)
-            if args.adv_share > 0:  # each new episode: attacked at every step by the learned adversary, or not
+            new_episode = next_start.bool()  # each new episode: clean, the learned adversary's, or the mixture's
+            if args.clean_share > 0:
+                drawn = torch.from_numpy(attack_rng.random(args.num_envs) < args.clean_share).to(device)
+                clean_episode = torch.where(new_episode, drawn, clean_episode)
+            if args.adv_share > 0:
                 drawn = torch.from_numpy(attack_rng.random(args.num_envs) < args.adv_share).to(device)
-                learned_episode = torch.where(next_start.bool(), drawn, learned_episode)
-            learned_mask = learned_episode | adversary_phase  # in its own phase, every env
+                learned_episode = torch.where(new_episode, drawn & ~clean_episode, learned_episode)
+            learned_mask = (learned_episode | adversary_phase) & ~clean_episode  # in its own phase, every attacked env
+            attack_mask = attack_mask & ~clean_episode
             adv_obs[step] = agent.normalize(next_obs)
-            with torch.no_grad():  # a ~ N(mu(s), sigma), from the adversary's own generator
+            with torch.no_grad():  # a ~ N(mu(s), sigma), from the adversary's own generator; its mean if so asked
                 adv_dist = adversary.dist(adv_obs[step])
                 adv_actions[step] = adv_dist.mean + adv_dist.stddev * torch.randn(
                     adv_dist.mean.shape, generator=adv_generator, device=device)
+                if not adversary_phase and args.adv_agent_phase_actions == "mean":
+                    adv_actions[step] = adv_dist.mean
                 adv_logprobs[step] = adv_dist.log_prob(adv_actions[step]).sum(-1)
                 adv_values[step] = adversary.get_value(adv_obs[step])
+                adv_steps[step] = learned_mask
             # l.7-10: the attacks where attacked, the LSTM step on what the agent sees, a_t; into the storage (l.12)
             (seen_norm[step], clean_norm[step], rollout_features[step], lstm_state, actions[step],
              attack_labels[step]) = rollout_step(agent, next_obs, lstm_state, next_start, attack_mask, attack_kind,
                                                  attack_eps, noise_mask, args, attack_rng,
                                                  rollout_features[step - 1] if step else first_prev_features,
-                                                 learned_mask, adv_actions[step].clamp(-1.0, 1.0))
+                                                 learned_mask, adv_actions[step].clamp(-1.0, 1.0),
+                                                 args.eps * eps_scale)
             starts[step] = next_start
 
             # TRY NOT TO MODIFY: execute the game and log data (l.11)
             action = actions[step].cpu().numpy().clip(action_low, action_high)
             next_obs_np, reward, terminations, truncations, infos = envs.step(action)
             reward = torch.as_tensor(reward, dtype=torch.float32, device=device)
-            adv_rewards[step] = -reward  # the adversary's reward: minus the agent's (as scaled for the agent)
+            agent_rewards[step], adv_bootstrap[step] = reward, 0.0  # (as scaled for the agent)
             idx = np.nonzero(truncations & ~terminations)[0]  # a time-limit cut: bootstrap with V(final_obs)
             if len(idx) > 0:  # (an env that also terminated gets no bootstrap)
                 final_obs = torch.as_tensor(np.stack(infos["final_obs"][idx]), dtype=torch.float32, device=device)
                 reward[idx] += truncation_bootstrap(agent, final_obs, lstm_state, idx, args.gamma)
                 with torch.no_grad():
-                    adv_rewards[step, idx] += args.gamma * adversary.get_value(agent.normalize(final_obs))
+                    adv_bootstrap[step, idx] = args.gamma * adversary.get_value(agent.normalize(final_obs))
             rewards[step] = reward
             next_obs = torch.as_tensor(next_obs_np, dtype=torch.float32, device=device)
             next_done = np.logical_or(terminations, truncations)
             next_start = torch.as_tensor(next_done, dtype=torch.float32, device=device)  # l.13: h reset next step
-            if "episode" in infos:
+            if "episode" in infos:  # by the episode's kind: a learned one was the adversary's at every step
                 finished = infos["_episode"]
-                for r, l in zip(infos["episode"]["r"][finished], infos["episode"]["l"][finished]):
-                    (adversary_returns if adversary_phase else episodic_returns).append(float(r))
-                    writer.add_scalar("adversary/episodic_return" if adversary_phase else "charts/episodic_return", r,
-                                      global_step)
-                    writer.add_scalar("charts/episodic_length", l, global_step)
+                for i in np.nonzero(finished)[0]:
+                    r, kind = float(infos["episode"]["r"][i]), ("learned" if learned_episode[i] else "clean" if
+                                                                clean_episode[i] else "mixture")
+                    (adversary_returns if kind == "learned" else episodic_returns).append(r)
+                    if kind == "clean":
+                        clean_returns.append(r)
+                    writer.add_scalar({"learned": "adversary/episodic_return", "clean": "charts/clean_return",
+                                       "mixture": "charts/episodic_return"}[kind], r, global_step)
+                    writer.add_scalar("charts/episodic_length", infos["episode"]["l"][i], global_step)
         prev_features = rollout_features[-1].clone()  # the storage is overwritten by the next rollout
         rollout_seconds += time.time() - iteration_start
 
@@ -728,8 +823,14 @@ if __name__ == "__main__":
                                                                b_clean_norm[:, mb], b_labels[:, mb], b_has_prev[:, mb],
                                                                args)
 
+                # SA-PPO: the policy's mean kept smooth over the eps ball (normalized units), along the sequences
+                sa_loss = sa_regularizer(agent, b_seen_norm[:, mb], b_starts[:, mb], mb_init,
+                                         agent.actor_mean(features).detach(), args.eps * eps_scale, args.sa_steps) \
+                    if args.sa_kappa > 0 and eps_scale > 0 else torch.zeros(())
+
                 # l.26
                 loss = pg_loss - args.ent_coef * entropy_loss + v_loss * args.vf_coef + args.lambda_d * detect_loss
+                loss = loss + args.sa_kappa * sa_loss
                 plumbing.stop_if_not_finite(loss, iteration, policy=pg_loss, value=v_loss, detect=detect_loss)
 
                 optimizer.zero_grad()  # l.27
@@ -739,13 +840,14 @@ if __name__ == "__main__":
 
             if args.target_kl is not None and approx_kl > args.target_kl:
                 break
-        if adversary_phase:  # ---- the adversary's PPO update, on every step of its phase's rollout (ATLA) ----
+        if adversary_phase and adv_steps.sum() >= args.adv_num_minibatches:  # ---- the adversary's PPO update ----
             with torch.no_grad():
                 adv_next_value = adversary.get_value(agent.normalize(next_obs))
-                adv_advantages, adv_returns = compute_gae(adv_rewards, adv_values, starts, adv_next_value, next_start,
-                                                          args.gamma, args.gae_lambda)
+                adv_advantages, adv_returns = adversary_gae(agent_rewards, adv_bootstrap, adv_values, starts,
+                                                            adv_next_value, next_start, args)
+            attacked_steps = adv_steps.flatten()  # the clean episodes' steps are not its
             adv_pg_loss, adv_v_loss = adversary_update(adversary, adv_optimizer, *(
-                x.reshape(args.batch_size, *x.shape[2:])  # (num_steps, num_envs, ...) -> (batch, ...)
+                x.reshape(args.batch_size, *x.shape[2:])[attacked_steps]  # (num_steps, num_envs, ...) -> (N, ...)
                 for x in (adv_obs, adv_actions, adv_logprobs, adv_advantages, adv_returns)), args)
         update_seconds += time.time() - update_start
 
@@ -769,7 +871,8 @@ if __name__ == "__main__":
                 "losses/entropy": entropy_loss.item(), "losses/old_approx_kl": old_approx_kl.item(),
                 "losses/approx_kl": approx_kl.item(), "losses/first_minibatch_ratio_error": first_ratio_error,
                 "losses/clipfrac": np.mean(clipfracs), "losses/explained_variance": explained_var,
-                "losses/focal_loss": focal.item(), "losses/pred_loss": pred_loss.item()})
+                "losses/focal_loss": focal.item(), "losses/pred_loss": pred_loss.item(),
+                "losses/sa_regularizer": sa_loss.item()})
         if (~truth).any():
             scalars["detection/residual_norm_clean"] = residual_norm[~truth].mean().item()
         if truth.any():
@@ -777,8 +880,13 @@ if __name__ == "__main__":
         for name, value in scalars.items():
             writer.add_scalar(name, value, global_step)
         adversary_return = np.mean(adversary_returns[-10:]) if adversary_returns else float("nan")
+        clean_return = np.mean(clean_returns[-10:]) if clean_returns else float("nan")
+        for key, value in (("step", global_step), ("return_under_adversary", adversary_return),
+                           ("clean_return", clean_return)):
+            adversary_curve[key].append(float(value))
         print(f"iter {iteration}/{args.num_iterations} {'adversary' if adversary_phase else 'agent'} step "
-              f"{global_step} return {recent_return:.1f} under the adversary {adversary_return:.1f} "
+              f"{global_step} return {recent_return:.1f} clean {clean_return:.1f} under the adversary "
+              f"{adversary_return:.1f} eps_scale {eps_scale:.3f} "
               f"det_acc {det_accuracy:.3f} SPS {sps}", flush=True)
 
         if args.save_model and (iteration == args.num_iterations or  # the last, and every --checkpoint-every
@@ -786,7 +894,10 @@ if __name__ == "__main__":
             plumbing.save_checkpoint(checkpoint_path, ALGO, agent, args, global_step, iteration,  # atomic
                                      {**plumbing.resume_state(optimizer, envs, attack_rng),  # and the adversary's
                                       "adversary": adversary.state_dict(), "adversary_optimizer":
-                                      adv_optimizer.state_dict(), "adversary_rng": adv_generator.get_state()})
+                                      adv_optimizer.state_dict(), "adversary_rng": adv_generator.get_state(),
+                                      "adversary_curve": adversary_curve})
+            save_adversary(os.path.join(os.path.dirname(checkpoint_path), "adversary.pt"), adversary, args,
+                           checkpoint_path, obs_dim, act_dim, global_step, adversary_curve)
 
     if args.save_model:
         print(f"model saved to {checkpoint_path}")

@@ -116,7 +116,8 @@ def train_tiny_run(name, folder):
     cwd.mkdir()
     code, _, stderr = run_script(script(f"{name}.py"), [*TINY_FLAGS[name], "--threads", "1"], cwd)
     assert code == 0, stderr
-    (checkpoint,) = glob.glob(str(cwd / "runs" / "*" / "*.pt"))
+    (checkpoint,) = [p for p in glob.glob(str(cwd / "runs" / "*" / "*.pt"))
+                     if os.path.basename(p) != "adversary.pt"]  # trident_atla's co-trained adversary beside it
     return checkpoint, stderr, os.path.dirname(checkpoint)
 
 

@@ -1,4 +1,4 @@
-"""trident_atla.py: TRIDENT trained against a co-trained learned adversary as well as the mixture."""
+"""trident_atla.py: TRIDENT trained by ATLA's recipe (a co-trained learned adversary), with the SA regularizer."""
 import glob
 import os
 import sys
@@ -26,7 +26,7 @@ def test_with_the_adversary_removed_it_trains_the_mixture_step_for_step(tiny_che
     """No learned adversary, no eps warm-up, the mixture's raw eps range: trident_mixture.py's checkpoint, bit for
     bit (the adversary's weights and action noise come from its own random streams)."""
     flags = [*TINY_FLAGS["trident_mixture"], "--adv-share", "0", "--adversary-iterations", "0", "--eps-warmup", "0",
-             "--attack-space", "raw", "--eps-range", "0.1", "0.2"]
+             "--clean-share", "0", "--sa-kappa", "0", "--attack-space", "raw", "--eps-range", "0.1", "0.2"]
     result = run(flags, tmp_path)
     assert result.returncode == 0, result.stderr
     (path,) = glob.glob(str(tmp_path / "runs" / "*" / "trident.pt"))
@@ -35,7 +35,7 @@ def test_with_the_adversary_removed_it_trains_the_mixture_step_for_step(tiny_che
     assert all(torch.equal(mine["state_dict"][k], mixture["state_dict"][k]) for k in mixture["state_dict"])
 
 
-def test_the_learned_adversary_perturbs_its_envs_by_eps_hardtanh_a_and_they_are_labelled_attacked():
+def test_the_learned_adversary_perturbs_its_envs_by_eps_hardtanh_a_at_eps_whatever_the_mixtures_eps():
     torch.manual_seed(0)
     agent = atla.Agent(OBS_DIM, ACT_DIM, hidden=32)
     agent.update_obs_rms(torch.randn(500, OBS_DIM) * 3 + 1)
@@ -46,10 +46,12 @@ def test_the_learned_adversary_perturbs_its_envs_by_eps_hardtanh_a_and_they_are_
     direction = torch.rand(NUM_ENVS, OBS_DIM) * 2 - 1
     rng = np.random.default_rng(0)
     seen_norm, clean_norm, _, _, _, labels = atla.rollout_step(
-        agent, obs, state, start, attack_mask, np.zeros(NUM_ENVS, dtype=np.int64), torch.full((NUM_ENVS,), 0.15),
-        torch.ones(NUM_ENVS, dtype=torch.bool), args, rng, torch.zeros(NUM_ENVS, 32), learned, direction)
+        agent, obs, state, start, attack_mask, np.zeros(NUM_ENVS, dtype=np.int64), torch.full((NUM_ENVS,), 0.03),
+        torch.ones(NUM_ENVS, dtype=torch.bool), args, rng, torch.zeros(NUM_ENVS, 32), learned, direction, 0.15)
     in_normalized_units = seen_norm - clean_norm  # the ball is eps in normalized units (no clipping at these obs)
+    # the mixture's eps (drawn from --eps-range: 0.03 here) is not the learned adversary's
     torch.testing.assert_close(in_normalized_units[learned], 0.15 * direction[learned], atol=1e-4, rtol=0)
+    assert in_normalized_units[~learned & attack_mask].abs().amax() <= 0.03 + 1e-4
     assert labels[learned].all() and torch.equal(labels[~learned], attack_mask[~learned])
     assert in_normalized_units[~learned & ~attack_mask].abs().amax() > 0  # sensor noise only off the attacked envs
 
@@ -88,6 +90,12 @@ def test_each_phase_trains_its_own_side_and_resume_restores_the_adversary(tiny_c
     (["--adv-learning-rate", "0"], "--adv-learning-rate must be a finite number > 0"),
     (["--adv-num-minibatches", "3"], "--adv-num-minibatches 3 must divide the batch of 2048 steps"),
     (["--adv-log-std-init", "nan"], "--adv-log-std-init must be finite"),
+    (["--clean-share", "1.2"], "--clean-share must be in [0, 1]"),
+    (["--adv-value-learning-rate", "0"], "--adv-value-learning-rate must be a finite number > 0"),
+    (["--adv-ent-coef", "-1"], "--adv-ent-coef must be a finite number >= 0"),
+    (["--sa-kappa", "inf"], "--sa-kappa must be a finite number >= 0"),
+    (["--sa-steps", "0"], "--sa-steps must be >= 1"),
+    (["--adv-agent-phase-actions", "max"], "adv-agent-phase-actions"),
 ])
 def test_bad_adversary_flags_are_refused_in_one_line(flags, message, tmp_path, capsys, monkeypatch):
     monkeypatch.chdir(tmp_path)
@@ -95,3 +103,90 @@ def test_bad_adversary_flags_are_refused_in_one_line(flags, message, tmp_path, c
     assert code == 2 and message in err, err
     assert "Traceback" not in err and len(err.strip().splitlines()) == 1
     assert not os.path.exists(tmp_path / "runs")
+
+
+def test_the_adversary_learns_to_lower_the_agents_reward():
+    """Its reward is minus the agent's: from a batch where the agent lost reward exactly when the adversary's action
+    pointed along w, one PPO phase moves the adversary's mean along w (a flipped sign moves it away)."""
+    torch.manual_seed(0)
+    adversary, args = atla.Adversary(OBS_DIM, 16), atla.Args(adv_update_epochs=4)
+    optimizer = torch.optim.Adam(adversary.parameters(), lr=3e-3)
+    obs, w = torch.randn(512, OBS_DIM), torch.nn.functional.normalize(torch.randn(OBS_DIM), dim=0)
+    with torch.no_grad():
+        dist = adversary.dist(obs)
+        actions = dist.sample()
+        logprobs, values = dist.log_prob(actions).sum(-1), adversary.get_value(obs)
+    agent_rewards = -(actions @ w)  # (512,): the agent loses what the adversary's action puts along w
+    steps = (512, 1)  # each step its own one-step episode: the return is the step's reward
+    advantages, returns = atla.adversary_gae(agent_rewards.view(steps), torch.zeros(steps), values.view(steps),
+                                             torch.ones(steps), torch.zeros(1), torch.ones(1), args)
+    assert (returns.flatten() * agent_rewards < 0).all() or torch.allclose(returns.flatten(), -agent_rewards)
+    before = (adversary.dist(obs).mean @ w).mean().item()
+    atla.adversary_update(adversary, optimizer, obs, actions, logprobs, advantages.flatten(), returns.flatten(), args)
+    assert (adversary.dist(obs).mean @ w).mean().item() > before + 0.05
+
+
+def test_sgld_stays_in_the_eps_ball_and_finds_a_larger_gap_than_random_deltas():
+    torch.manual_seed(0)
+    agent = atla.Agent(OBS_DIM, ACT_DIM, hidden=32)
+    obs = torch.randn(16, 4, OBS_DIM)  # (T, B, obs_dim) normalized
+    starts, init = torch.zeros(16, 4), agent.zero_state(4)
+    starts[0], starts[9, 1] = 1.0, 1.0  # an episode starts inside lane 1's sequence
+    with torch.no_grad():
+        clean_mean = agent.action_dist(agent.unroll(obs, starts, init)).mean
+
+    def gap(delta):
+        with torch.no_grad():
+            mean = agent.action_dist(agent.unroll(obs + delta, starts, init)).mean
+        return (((mean - clean_mean) / agent.actor_logstd.exp()) ** 2).sum(-1).mean().item()
+
+    delta = atla.sgld_delta(agent, obs, starts, init, clean_mean, 0.15, 2)
+    assert delta.abs().max() <= 0.15 + 1e-6 and delta.abs().max() > 0.1
+    random_gaps = [gap((torch.rand_like(obs) * 2 - 1) * 0.15) for _ in range(20)]
+    assert gap(delta) > 2 * max(random_gaps)
+    value = atla.sa_regularizer(agent, obs, starts, init, clean_mean, 0.15, 2)
+    value.backward()  # its gradient reaches the policy
+    assert value.item() > max(random_gaps) and agent.lstm.weight_ih_l0.grad.abs().sum() > 0
+
+
+def test_the_co_trained_adversary_is_scored_by_eval(tiny_checkpoints, tmp_path, capsys):
+    from conftest import run_eval_in_process
+
+    path = tiny_checkpoints["trident_atla"]
+    adversary = os.path.join(os.path.dirname(path), "adversary.pt")
+    saved = torch.load(adversary, weights_only=True)
+    assert saved["algo"] == "adversary" and saved["kind"] == "sa-rl" and saved["global_step"] == 512
+    done = torch.load(path, weights_only=True)
+    w = done["resume"]["adversary"]
+    assert torch.equal(saved["state_dict"]["action_net.weight"], w["actor_mean.4.weight"])
+    assert torch.equal(saved["state_dict"]["log_std"], w["actor_logstd"][0])
+    out = tmp_path / "scored.json"
+    code, _, err = run_eval_in_process([path, "--attack", "adversary", "--adversary", adversary, "--episodes", "2",
+                                        "--max-steps", "5", "--calibration-episodes", "2", "--json", str(out)], capsys)
+    assert code == 0, err
+    import json
+
+    (row,) = json.loads(out.read_text())["checkpoints"][0]["results"]
+    assert row["attack"] == "adversary" and row["eps"] == saved["eps"] and row["detection"]["recall"] is not None
+
+
+def test_resume_goes_on_with_the_eps_ramp_where_it_stopped(tmp_path):
+    """The ramp scales every attack's eps and the regularizer's ball; a resumed run takes it up at its iteration."""
+    flags = [*TINY_FLAGS["trident_atla"], "--eps-warmup", "1.0", "--checkpoint-every", "1"]
+    result = run(flags, tmp_path)
+    assert result.returncode == 0, result.stderr
+    scales = [float(line.split("eps_scale ")[1].split()[0]) for line in result.stdout.splitlines()
+              if line.startswith("iter ")]
+    assert scales == [0.0, 0.25, 0.5, 0.75]
+    (path,) = glob.glob(str(tmp_path / "runs" / "*" / "trident.pt"))
+    done = torch.load(path, weights_only=True)
+    assert done["iteration"] == 4 and done["resume"]["adversary_curve"]["step"] == [128, 256, 384, 512]
+    longer = dict(done, args=dict(done["args"], total_timesteps=6 * 128, accel="off"))
+    torch.save(longer, tmp_path / "start.pt")
+    result = run(["--resume", str(tmp_path / "start.pt")], tmp_path)
+    assert result.returncode == 0, result.stderr
+    scales = [float(line.split("eps_scale ")[1].split()[0]) for line in result.stdout.splitlines()
+              if line.startswith("iter ")]
+    assert scales == [4 / 6, 5 / 6] or np.allclose(scales, [0.667, 0.833], atol=1e-3)
+    now = torch.load(tmp_path / "start.pt", weights_only=True)
+    assert len(now["resume"]["adversary_curve"]["step"]) == 6
