@@ -493,27 +493,28 @@ def evaluate_sequences(agent, unroll, obs_norm, starts, actions, init_state):
     return features, dist.log_prob(actions).sum(-1), dist.entropy().sum(-1), agent.get_value(features)
 
 
-def sgld_delta(agent, obs_norm, starts, init_state, clean_mean, eps, steps):
+def sgld_delta(agent, obs_norm, starts, init_state, clean_mean, eps, steps, unroll=Agent.unroll):
     """SA-PPO's inner maximization along whole TBPTT sequences (T, B, obs_dim), in normalized units: a delta with
     |delta_t| <= eps that raises sum_i ((mu(s + delta)_t,i - mu(s)_t,i) / sigma_i)^2, each step's delta also entering
     the LSTM; `steps` SGLD steps of eps/steps (signed ascent with SA-PPO's tiny noise, projected back on the ball)
-    from a uniform start of one step. clean_mean: mu(s), held fixed."""
+    from a uniform start of one step. clean_mean: mu(s), held fixed. unroll: the update's (Agent.unroll, or accel/'s
+    where it gives the same numbers)."""
     step = eps / steps
     sigma = agent.actor_logstd.exp().detach()
     delta = (torch.rand_like(obs_norm) * 2 - 1) * step
     for _ in range(steps):
         x = (obs_norm + delta).requires_grad_(True)
-        gap = ((agent.action_dist(agent.unroll(x, starts, init_state)).mean - clean_mean) / sigma) ** 2
+        gap = ((agent.action_dist(unroll(agent, x, starts, init_state)).mean - clean_mean) / sigma) ** 2
         (grad,) = torch.autograd.grad(gap.sum(), x)
         noise = torch.randn_like(grad) * math.sqrt(2 * step) * 1e-5  # SGLD's noise at SA-PPO's temperature
         delta = (delta + step * (grad + noise).sign()).clamp(-eps, eps)
     return delta.detach()
 
 
-def sa_regularizer(agent, obs_norm, starts, init_state, clean_mean, eps, steps):
+def sa_regularizer(agent, obs_norm, starts, init_state, clean_mean, eps, steps, unroll=Agent.unroll):
     """The SA regularizer: sum_i ((mu(s + delta) - mu(s)) / sigma)^2 at sgld_delta's delta, its mean over (T, B)."""
-    delta = sgld_delta(agent, obs_norm, starts, init_state, clean_mean, eps, steps)
-    mean = agent.action_dist(agent.unroll(obs_norm + delta, starts, init_state)).mean
+    delta = sgld_delta(agent, obs_norm, starts, init_state, clean_mean, eps, steps, unroll)
+    mean = agent.action_dist(unroll(agent, obs_norm + delta, starts, init_state)).mean
     return (((mean - clean_mean) / agent.actor_logstd.exp().detach()) ** 2).sum(-1).mean()
 
 
@@ -542,7 +543,7 @@ def adversary_update(adversary, optimizer, obs, actions, logprobs, advantages, r
             loss = pg_loss - args.adv_ent_coef * dist.entropy().sum(-1).mean() + args.vf_coef * v_loss
             optimizer.zero_grad()
             loss.backward()
-            nn.utils.clip_grad_norm_(adversary.parameters(), args.max_grad_norm)
+            nn.utils.clip_grad_norm_(adversary.parameters(), args.max_grad_norm, foreach=True)
             optimizer.step()
     return pg_loss.item(), v_loss.item()
 
@@ -607,7 +608,7 @@ if __name__ == "__main__":
         adversary = Adversary(obs_dim, args.adv_hidden, args.adv_log_std_init).to(device)
     adv_optimizer = torch.optim.Adam([  # the policy's and the value's step sizes, as ATLA's two optimizers
         {"params": [*adversary.actor_mean.parameters(), adversary.actor_logstd], "lr": args.adv_learning_rate},
-        {"params": adversary.critic.parameters(), "lr": args.adv_value_learning_rate}], eps=1e-5)
+        {"params": adversary.critic.parameters(), "lr": args.adv_value_learning_rate}], eps=1e-5, fused=True)
     adv_generator = torch.Generator(device=device).manual_seed(args.seed + 1)  # the adversary's action noise
     adversary_curve = {"step": [], "return_under_adversary": [], "clean_return": []}  # logged per iteration
     global_step, start_iteration = 0, 1
@@ -825,7 +826,8 @@ if __name__ == "__main__":
 
                 # SA-PPO: the policy's mean kept smooth over the eps ball (normalized units), along the sequences
                 sa_loss = sa_regularizer(agent, b_seen_norm[:, mb], b_starts[:, mb], mb_init,
-                                         agent.actor_mean(features).detach(), args.eps * eps_scale, args.sa_steps) \
+                                         agent.actor_mean(features).detach(), args.eps * eps_scale, args.sa_steps,
+                                         unroll_fn) \
                     if args.sa_kappa > 0 and eps_scale > 0 else torch.zeros(())
 
                 # l.26

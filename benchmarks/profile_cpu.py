@@ -26,6 +26,7 @@ PIECES = [
     ("  mj_step (MuJoCo itself)", "~", "<built-in method mujoco._functions.mj_step>"),
     ("the agent's update: sequences forward", ".py", "evaluate_sequences"),
     ("  backward (the agent's and the adversary's)", "_tensor.py", "backward"),
+    ("  the SA regularizer (SGLD and its forward)", ".py", "sa_regularizer"),
     ("the adversary's update", ".py", "adversary_update"),
     ("imports (once per run)", "~", "<built-in method builtins.__import__>"),
 ]
