@@ -15,6 +15,7 @@ import hashlib
 import itertools
 import math
 import os
+import sys
 import time
 from dataclasses import asdict, dataclass, field
 from types import SimpleNamespace
@@ -108,7 +109,8 @@ class Args:
     """also write the checkpoints every N env steps (0: only at the end)"""
     resume: Optional[str] = None
     """any adversary.pt of a run to go on from: the whole run resumes (its flags, each member's weights, optimizer,
-    reward scale and generator); a resumed run starts new episodes; other flags are ignored"""
+    reward scale and generator); a resumed run starts new episodes; other flags are ignored, but a larger
+    --total-timesteps trains a PPO run on to it (a finished run too)"""
 
 
 def short(value):
@@ -774,8 +776,10 @@ def setup(argv=None):
     """Parse and check the flags, load the victim (and, with --resume, the run's state): one line and exit 2 on bad
     input. Returns (args, None or {"checkpoint": the adversary.pt named, "run": the run's state (sa-rl, pa-ad)},
     victim, what the adversary records of it)."""
+    argv = sys.argv[1:] if argv is None else list(argv)
     args = plumbing.parse_args(Args, argv)
     resumed = None
+    train_on = any(a == "--total-timesteps" or a.startswith("--total-timesteps=") for a in argv)
     if args.resume:  # the run goes on with its own flags, in its own folder
         named = plumbing.load_resume(args.resume, ALGO, Args)
         resumed, run_args = {"checkpoint": named, "run": None}, named["resume"].get("run_args")  # rs: in its file
@@ -788,7 +792,14 @@ def setup(argv=None):
                 plumbing.fail(f"--resume {args.resume}: its run state {path} is not readable ({type(e).__name__})")
         if not isinstance(run_args, dict) or not set(run_args) <= set(Args.__dataclass_fields__):
             plumbing.fail(f"--resume {args.resume}: written by an older adversary.py; train it anew")
-        args = Args(**{**run_args, "resume": args.resume})
+        budget = run_args["total_timesteps"]
+        if train_on and args.total_timesteps < budget:
+            plumbing.fail(f"--total-timesteps {args.total_timesteps}: the run to resume has a budget of {budget}; "
+                          "a resumed run can only train on")
+        if train_on and run_args["kind"] == "rs":
+            plumbing.fail("--total-timesteps: rs's budget is --rs-iterations, which a resumed run keeps")
+        args = Args(**{**run_args, "resume": args.resume,
+                       "total_timesteps": args.total_timesteps if train_on else budget})
     check_args(args)
     victim, info = load_victim(args.victim)
     if resumed and resumed["checkpoint"]["victim"]["sha256"] != info["sha256"]:

@@ -10,7 +10,10 @@ Two grids. `even` is the same list of configurations for every victim (docs/robu
 results/robust_rl/even/; `reduced` is the smaller one the committed table was measured with, in results/robust_rl/.
 train writes <folder>/adversaries/<victim>__<config>.{pt,png} (the checkpoint stripped of its resume state) and one
 <victim>__<group>.log per group; a group whose adversaries are all there is skipped, and a group stopped part way
-resumes from its run folder, so a run can be stopped and started again. eval writes <folder>/<victim>.json (the
+resumes from its run folder, so a run can be stopped and started again. The even grid's convergence rule: a PPO
+group in which any adversary's victim return still fell by more than 5% of the victim's natural return (10
+episodes, <folder>/natural/) over its last 10% of steps trains on, all its members in step, to 2M steps, once; the
+table marks any that still fall. eval writes <folder>/<victim>.json (the
 protocol: eps 0.15 normalized, every step, 50 episodes) and <victim>_paper.json (raw eps 0.15 at p 0.3, the same
 episodes). table reads the reduced grid's files.
 """
@@ -48,6 +51,9 @@ REDUCED = {
 }
 EXTRA = ("sa-rl_lr3e-4_mean_2M", "sa-rl_lr3e-4_mean_2M_seed2")  # a longer budget, run on TRIDENT seed 1 only
 PAPER_ATTACKS = ["none", "fgsm", "random", "critic", "pgd", "mad"]
+# the convergence rule: an adversary whose victim's return still falls by more than FALL_SHARE of the natural return
+# over its last 10% of steps trains on to TRAIN_ON steps (its whole group, in step), once
+FALL_SHARE, TRAIN_ON = 0.05, 2_000_000
 
 
 def victim_name(path):
@@ -119,10 +125,17 @@ def train(victims, grid_name, groups, jobs):
         for group, flags in grid(grid_name, victim).items():
             configs = members(group, flags)
             chosen = group in groups if groups else group not in EXTRA
-            if chosen and not all(os.path.isfile(adversary_path(victim, c, folder))
-                                                               for c in configs):
+            paths = [adversary_path(victim, c, folder) for c in configs]
+            if chosen and not all(os.path.isfile(p) for p in paths):
                 queue.append((victim, group, flags, configs))
-    running = []
+            elif chosen and grid_name == "even" and to_train_on(victim, folder, configs, [
+                    torch.load(p, weights_only=True) for p in paths]):
+                if glob.glob(os.path.join(RUNS, grid_name, f"{victim_name(victim)}__{group}", "*", "**", "run.pt"),
+                             recursive=True):
+                    queue.append((victim, group, [*flags, "--total-timesteps", str(TRAIN_ON)], configs))
+                else:
+                    print(f"cannot train {victim_name(victim)} {group} on: its run folder is gone", flush=True)
+    running, trained_on = [], set()
     while queue or running:
         while queue and len(running) < jobs:
             victim, group, flags, configs = queue.pop(0)
@@ -130,7 +143,10 @@ def train(victims, grid_name, groups, jobs):
             existing = sorted(glob.glob(os.path.join(run_dir, "*", "**", "adversary.pt"), recursive=True),
                               key=os.path.getmtime)[-1:]
             command = [sys.executable, os.path.join(ROOT, "adversary.py"), "--threads", "1"]
-            command += ["--resume", existing[0]] if existing else ["--victim", victim, *flags, "--output-dir", run_dir]
+            budget = [flags[len(flags) - 1 - flags[::-1].index("--total-timesteps") + 1]] \
+                if "--total-timesteps" in flags else []  # the last one given: a train-on's
+            command += ["--resume", existing[0], *(["--total-timesteps", *budget] if budget else [])] if existing \
+                else ["--victim", victim, *flags, "--output-dir", run_dir]
             log = open(os.path.join(folder, "adversaries", f"{victim_name(victim)}__{group}.log"), "a")
             print(f"start {victim_name(victim)} {group} ({len(configs)} adversaries)", flush=True)
             running.append((victim, group, configs, run_dir, time.time(), subprocess.Popen(command, stdout=log,
@@ -147,12 +163,57 @@ def train(victims, grid_name, groups, jobs):
             run = max(glob.glob(os.path.join(run_dir, "*", "")), key=os.path.getmtime)  # the run that finished
             done = [os.path.join(run, "adversary.pt")] if len(configs) == 1 else \
                 [os.path.join(run, label, "adversary.pt") for label, _ in group_labels(run)]
-            for config, path in zip(configs, done):
+            if grid_name == "even" and (victim, group) not in trained_on and to_train_on(
+                    victim, folder, configs, [torch.load(path, weights_only=True) for path in done]):
+                trained_on.add((victim, group))  # once
+                queue.insert(0, (victim, group, [*flags, "--total-timesteps", str(TRAIN_ON)], configs))
+                continue
+            for config, path in zip(configs, done):  # what is committed: each adversary at its last budget
                 target = adversary_path(victim, config, folder)
-                if not os.path.isfile(target):
+                if not os.path.isfile(target) or torch.load(target, weights_only=True)["global_step"] < \
+                        torch.load(path, weights_only=True)["global_step"]:
                     strip(path, target)
                     os.replace(os.path.join(os.path.dirname(path), "curve.png"), target.replace(".pt", ".png"))
             print(f"done {victim_name(victim)} {group} in {(time.time() - started) / 60:.1f} min", flush=True)
+
+
+def natural_return(victim, folder):
+    """The victim's mean clean return over 10 episodes (eval.py, written once to <folder>/natural/<victim>.json)."""
+    out = os.path.join(folder, "natural", f"{victim_name(victim)}.json")
+    if not os.path.isfile(out):
+        os.makedirs(os.path.dirname(out), exist_ok=True)
+        subprocess.run([sys.executable, os.path.join(ROOT, "eval.py"), victim, "--attack", "none", "--episodes", "10",
+                        "--workers", "1", "--no-progress", "--json", out], check=True, capture_output=True, cwd=ROOT)
+    with open(out) as f:
+        return json.load(f)["checkpoints"][0]["results"][0]["mean"]
+
+
+def still_falling(curve, natural):
+    """(whether, by how much): the mean victim return of the episodes that ended in the adversary's last 10% of steps,
+    against those of the 10% before, fell by more than FALL_SHARE of the natural return."""
+    points = [(s, r) for s, r in zip(curve["step"], curve["victim_return"]) if r is not None]
+    if not points:
+        return False, 0.0
+    end = points[-1][0]
+    last = [r for s, r in points if s > 0.9 * end]
+    before = [r for s, r in points if 0.8 * end < s <= 0.9 * end]
+    if not last or not before:
+        return False, 0.0
+    drop = sum(before) / len(before) - sum(last) / len(last)
+    return drop > FALL_SHARE * abs(natural), drop
+
+
+def to_train_on(victim, folder, configs, checkpoints):
+    """The convergence rule for one group's adversaries (PPO kinds, below TRAIN_ON steps): True, with one line,
+    if any of them is still falling."""
+    if checkpoints[0]["kind"] == "rs" or min(c["global_step"] for c in checkpoints) >= TRAIN_ON:
+        return False
+    natural = natural_return(victim, folder)
+    falling = [config for config, c in zip(configs, checkpoints) if still_falling(c["curve"], natural)[0]]
+    if falling:
+        print(f"train on {victim_name(victim)} to {TRAIN_ON} steps, the group of {' '.join(falling)}: still "
+              "falling", flush=True)
+    return bool(falling)
 
 
 def group_labels(run):

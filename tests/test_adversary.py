@@ -459,3 +459,49 @@ def test_the_grid_trains_a_group_as_one_process_and_writes_each_adversary(tiny_c
     mean = torch.load(robust_rl.adversary_path(victim, "sa-rl_lr1e-3_mean", str(tmp_path / "out")), weights_only=True)
     assert (mean["args"]["learning_rate"], mean["args"]["victim_actions"]) == (1e-3, "mean")
     assert len(os.listdir(tmp_path / "runs" / "reduced" / f"{name}__sa-rl")) == 1  # one process for the group
+
+
+def test_still_falling_compares_the_last_tenth_of_steps_with_the_tenth_before():
+    sys.path.insert(0, os.path.join(os.path.dirname(script("eval.py")), "experiments"))
+    import robust_rl
+
+    steps = list(range(1, 101))
+    flat = {"step": steps, "victim_return": [1000.0] * 100}
+    falling = {"step": steps, "victim_return": [1000.0] * 90 + [900.0] * 10}  # 100 below: 10% of a natural 1000
+    rising = {"step": steps, "victim_return": [900.0] * 90 + [1000.0] * 10}
+    gaps = {"step": steps, "victim_return": [1000.0] * 85 + [None] * 5 + [960.0] * 10}  # updates with no episode
+    assert robust_rl.still_falling(flat, 1000.0) == (False, 0.0)
+    assert robust_rl.still_falling(falling, 1000.0) == (True, 100.0)
+    assert robust_rl.still_falling(falling, 3000.0)[0] is False  # 100 is under 5% of 3000
+    assert robust_rl.still_falling(rising, 1000.0)[0] is False
+    assert robust_rl.still_falling(gaps, 1000.0) == (False, 40.0)  # 40 is under 50
+
+
+def test_the_even_grid_trains_a_still_falling_group_on_from_where_it_stopped(tiny_checkpoints, tmp_path, monkeypatch,
+                                                                              capsys):
+    sys.path.insert(0, os.path.join(os.path.dirname(script("eval.py")), "experiments"))
+    import robust_rl
+
+    tiny = [*TINY, "--total-timesteps", "256", "--calibration-episodes", "0"]
+    monkeypatch.setitem(robust_rl.FOLDERS, "even", str(tmp_path / "out"))
+    monkeypatch.setattr(robust_rl, "RUNS", str(tmp_path / "runs"))
+    monkeypatch.setattr(robust_rl, "TRAIN_ON", 512)
+    monkeypatch.setattr(robust_rl, "natural_return", lambda victim, folder: 1000.0)
+    checked = []
+    monkeypatch.setattr(robust_rl, "still_falling", lambda curve, natural: checked.append(curve["step"][-1]) or
+                        (True, 100.0))
+    monkeypatch.setattr(robust_rl, "grid", lambda name, victim: {
+        "sa-rl": ["--kind", "sa-rl", "--learning-rate", "3e-4", "1e-3", *tiny]})
+    victim = tiny_checkpoints["sb3_baseline"]
+    robust_rl.train([victim], "even", None, jobs=1)
+    assert "train on" in capsys.readouterr().out and checked == [256, 256]  # once, at 256; not again at 512
+    runs = os.listdir(tmp_path / "runs" / "even" / f"{robust_rl.victim_name(victim)}__sa-rl")
+    assert len(runs) == 1  # trained on in its own run folder
+    for config in ("sa-rl_lr3e-4", "sa-rl_lr1e-3"):
+        checkpoint = torch.load(robust_rl.adversary_path(victim, config, str(tmp_path / "out")), weights_only=True)
+        assert checkpoint["global_step"] == 512 and checkpoint["args"]["total_timesteps"] == 512
+        assert checkpoint["curve"]["step"] == [128, 256, 384, 512] and checkpoint["resume"] is None
+    (member,) = glob.glob(str(tmp_path / "runs" / "even" / "*" / "*" / "lr1e-3" / "adversary.pt"))
+    with pytest.raises(SystemExit) as e:
+        adversary.setup(["--resume", member, "--total-timesteps", "256"])
+    assert e.value.code == 2
