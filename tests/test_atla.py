@@ -190,3 +190,17 @@ def test_resume_goes_on_with_the_eps_ramp_where_it_stopped(tmp_path):
     assert scales == [4 / 6, 5 / 6] or np.allclose(scales, [0.667, 0.833], atol=1e-3)
     now = torch.load(tmp_path / "start.pt", weights_only=True)
     assert len(now["resume"]["adversary_curve"]["step"]) == 6
+
+
+def test_the_training_curve_plots_from_the_co_trained_adversary(tiny_checkpoints, tmp_path, monkeypatch):
+    import runpy
+
+    adversary = os.path.join(os.path.dirname(tiny_checkpoints["trident_atla"]), "adversary.pt")
+    out = tmp_path / "curve.png"
+    monkeypatch.setattr(sys, "argv", ["atla_curve.py", adversary, "--png", str(out)])
+    runpy.run_path(script(os.path.join("experiments", "atla_curve.py")), run_name="__main__")
+    assert out.stat().st_size > 5000
+    monkeypatch.setattr(sys, "argv", ["atla_curve.py", tiny_checkpoints["trident_atla"], "--png", str(out)])
+    with pytest.raises(SystemExit) as e:  # the agent's checkpoint is not the adversary's
+        runpy.run_path(script(os.path.join("experiments", "atla_curve.py")), run_name="__main__")
+    assert "not a trident_atla adversary.pt" in str(e.value)
