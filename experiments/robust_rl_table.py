@@ -21,14 +21,14 @@ MODELS = {  # model -> the victims' checkpoint names, seeds 1-3
     "TRIDENT mixture": [f"trident_mixture_seed{s}_2M" for s in (1, 2, 3)],
     "TRIDENT without LSTM (ff_ablation)": ["paper_ff_ablation_seed1_2M",  # the paper sweep's; 2-3: the same defaults
                                            "ff_ablation_seed2_2M", "ff_ablation_seed3_2M"],
-    "TRIDENT vs a learned adversary (trident_atla)": [f"trident_atla_seed{s}_3M" for s in (1, 2, 3)],
+    "TRIDENT vs a learned adversary (trident_atla at fc153b9)": [f"trident_atla_seed{s}_3M" for s in (1, 2, 3)],
 }
 RECURRENCE = [("TRIDENT (default)", "TRIDENT without LSTM (ff_ablation)"),  # the paper's Table 2 question, here
               ("TRIDENT without detector (nodetect)", "TRIDENT without LSTM (ff_ablation)")]  # an LSTM, no detector
 COMPARISONS = [("TRIDENT (default)", "SB3 PPO (clean)"),  # does training under FGSM lift the worst case?
                ("TRIDENT mixture", "TRIDENT (default)"),  # and training under the mixture of attacks?
-               ("TRIDENT vs a learned adversary (trident_atla)", "TRIDENT (default)"),  # and against a learned one?
-               ("TRIDENT vs a learned adversary (trident_atla)", "TRIDENT mixture")]
+               ("TRIDENT vs a learned adversary (trident_atla at fc153b9)", "TRIDENT (default)"),  # and against a learned one?
+               ("TRIDENT vs a learned adversary (trident_atla at fc153b9)", "TRIDENT mixture")]
 STUDY = [  # trident_atla on seed 1, one choice changed at a time: (what changed, victim, the training flags)
     ("nothing (the defaults)", "trident_atla_seed1_3M", ""),
     ("without the learned adversary", "trident_atla_noadv_seed1_2M",

@@ -276,7 +276,7 @@ def test_a_tiny_adversary_round_trips_through_eval_and_the_protocol_is_determini
     # one seed of TRIDENT, none of the feed-forward ablation or of nodetect: neither test has its two seeds
     assert [t["p"] for t in table["recurrence"]] == [None, None]
     assert [t["models"][1] for t in table["recurrence"]] == ["TRIDENT without LSTM (ff_ablation)"] * 2
-    atla = "TRIDENT vs a learned adversary (trident_atla)"
+    atla = "TRIDENT vs a learned adversary (trident_atla at fc153b9)"
     assert [t["models"] for t in table["comparisons"]] == [["TRIDENT (default)", "SB3 PPO (clean)"],
                                                            ["TRIDENT mixture", "TRIDENT (default)"],
                                                            [atla, "TRIDENT (default)"], [atla, "TRIDENT mixture"]]
