@@ -1,4 +1,4 @@
-"""results/tables/robust_rl.{md,json} from results/robust_rl/<victim>.json (eval.py --protocol robust-rl; with
+"""results/tables/robust_rl.{md,json,png} from results/robust_rl/<victim>.json (eval.py --protocol robust-rl; with
 <victim>_more*.json: adversaries evaluated later with the protocol's settings, on the same episodes) and
 <victim>_paper.json (the paper's raw eps 0.15 at p 0.3): per model and seed, the natural return, each attack (RS,
 SA-RL: the minimum over the grid's final adversaries), the worst case and the attack that reached it, recall at the
@@ -10,6 +10,9 @@ import glob
 import json
 import os
 import re
+import textwrap
+
+import numpy as np
 
 ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 OUT = os.path.join(ROOT, "results", "robust_rl")
@@ -146,6 +149,43 @@ def fmt(x, pct=False):
     return f"{100 * x:.1f}%" if pct else f"{x:.0f}"
 
 
+def blind_worst_case(row):
+    """The lowest mean return over a row's attacks, the detector-aware one left out: comparable across every row."""
+    return min(a["mean"] for name, a in row["attacks"].items() if name != "sa-rl detector-aware")
+
+
+def figure(table_json, png):
+    """Each model's natural return and blind worst case, each seed a point and the median a bar, drawn from the
+    table's JSON."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    with open(table_json) as f:
+        models = json.load(f)["models"]
+    fig, ax = plt.subplots(figsize=(9, 4))
+    for i, (model, rows) in enumerate(models.items()):
+        rows = [r for r in rows if r is not None]
+        for j, (values, color, label) in enumerate(((
+                [r["natural"] for r in rows], "tab:green", "natural"),
+                ([blind_worst_case(r) for r in rows], "tab:red", "blind worst case"))):
+            x = i + (j - 0.5) * 0.3
+            if values:
+                ax.bar(x, float(np.median(values)), width=0.28, color=color, alpha=0.35, label=label if i == 0 else None)
+                ax.scatter([x] * len(values), values, color=color, s=14, zorder=3)
+    ax.set_xticks(range(len(models)))
+    ax.set_xticklabels([textwrap.fill(m, 20) for m in models], fontsize=7)
+    ax.axhline(0, color="black", lw=0.5)
+    ax.set_ylabel("return, 50 episodes (median bar, seeds as points)", fontsize=8)
+    ax.set_title("HalfCheetah-v5, the robust-RL protocol (eps 0.15 normalized, every step), the reduced grid",
+                 fontsize=9)
+    ax.set_ylim(top=ax.get_ylim()[1] * 1.12)
+    ax.legend(fontsize=8, ncol=2, loc="upper center")
+    fig.tight_layout()
+    fig.savefig(png, dpi=110)
+
+
 def main():
     models = {m: [model_row(v) for v in victims] for m, victims in MODELS.items()}
     lines = ["# TRIDENT in the robust-RL table", "",
@@ -254,8 +294,9 @@ def main():
         json.dump({"models": models, "median": medians, "published_v2": PUBLISHED, "columns": COLUMNS,
                    "recurrence": tests, "comparisons": comparisons, "study": study,
                    "not_run": {v: NOT_RUN[r] for v, r in REASON.items()}}, f, indent=1)
+    figure(f"{TABLE}.json", f"{TABLE}.png")
     print("\n".join(lines))
-    print(f"\nwrote {TABLE}.md and {TABLE}.json")
+    print(f"\nwrote {TABLE}.md, {TABLE}.json and {TABLE}.png")
 
 
 if __name__ == "__main__":

@@ -286,6 +286,10 @@ def test_a_tiny_adversary_round_trips_through_eval_and_the_protocol_is_determini
     assert "| not run (grid) |" in markdown and "not run (grid): not run yet" in markdown  # a missing row, explained
     # the study's rows: the one variant evaluated here, the others not run
     assert [s["row"] and s["row"]["worst_case"] for s in table["study"]] == [None, None, None, summary["worst_case"]]
+    # the picture is drawn from the JSON: the blind worst case leaves the detector-aware adversary out
+    assert (tmp_path / "table.png").stat().st_size > 10000
+    blind = min(a["mean"] for name, a in row["attacks"].items() if name != "sa-rl detector-aware")
+    assert robust_rl_table.blind_worst_case(row) == blind >= row["worst_case"]
 
 
 def test_the_recurrence_test_is_welchs_on_the_per_seed_worst_cases():
