@@ -35,6 +35,8 @@ OUT = FOLDERS["reduced"]
 RUNS = os.path.join(ROOT, "runs", "robust_rl")  # the groups' run folders, which a stopped group resumes from
 # the published scans' learning rates for the victim's kind (configs/attack_*_halfcheetah_scan.py of ATLA_robust_RL)
 LEARNING_RATES = {"recurrent": ["1e-3", "3e-3", "1e-2"], "feed-forward": ["3e-4", "1e-3", "3e-3"]}
+# and one below that range, in its own group (against the released ATLA-PPO (LSTM) + SA, lr 3e-4 was the strongest)
+BELOW = {"recurrent": "3e-4", "feed-forward": "1e-4"}
 RS = {"rs_e0.05_l0.3": ["--kind", "rs", "--rs-eps", "0.05", "--rs-lambda", "0.3"],
       "rs_e0.1_l1": ["--kind", "rs", "--rs-eps", "0.1", "--rs-lambda", "1"],
       "rs_e0.2_l3": ["--kind", "rs", "--rs-eps", "0.2", "--rs-lambda", "3"]}
@@ -74,11 +76,13 @@ def even_grid(kind, detector):
     """The even grid of one victim: 6 blind SA-RL configurations (the published learning rates for its kind x the
     victim's action mode while it trains: sampling, as published, or its mean, as it is evaluated), each trained
     twice (adversary seeds 1 and 2: one run of a configuration is one draw from a wide distribution), and the same
-    12 detector-aware (kappa 3) for a victim with a detector, in one process of K = 12 or 24; PA-AD at the two lower
-    learning rates, twice each, in one process; robust Sarsa's 3 settings."""
+    12 detector-aware (kappa 3) for a victim with a detector, in one process of K = 12 or 24; the same at one lower
+    learning rate (K = 4 or 8); PA-AD at the two lower published learning rates, twice each, in one process; robust
+    Sarsa's 3 settings."""
     lrs, seeds = LEARNING_RATES[kind], ["--seed", "1", "2"]
-    return {"sa-rl": ["--kind", "sa-rl", "--learning-rate", *lrs, "--victim-actions", "sample", "mean", *seeds,
-                      *(["--kappa", "0", "3"] if detector else [])],
+    modes = ["--victim-actions", "sample", "mean", *seeds, *(["--kappa", "0", "3"] if detector else [])]
+    return {"sa-rl": ["--kind", "sa-rl", "--learning-rate", *lrs, *modes],
+            f"sa-rl_lr{BELOW[kind]}": ["--kind", "sa-rl", "--learning-rate", BELOW[kind], *modes],
             "pa-ad": ["--kind", "pa-ad", "--learning-rate", *lrs[:2], *seeds], **RS}
 
 

@@ -431,8 +431,10 @@ def test_the_grid_gives_the_detector_aware_adversaries_only_to_victims_with_a_de
         assert ("sa-rl_kappa3" in reduced) == detector
         even = {group: robust_rl.members(group, flags) for group, flags in
                 robust_rl.grid("even", tiny_checkpoints[name]).items()}
-        blind = [c for c in even["sa-rl"] if "kappa3" not in c]
-        assert len(blind) == 12 and len(even["sa-rl"]) == (24 if detector else 12) and len(even["pa-ad"]) == 4
+        below = next(group for group in even if group.startswith("sa-rl_lr"))
+        blind = [c for c in even["sa-rl"] + even[below] if "kappa3" not in c]
+        assert len(blind) == 16 and len(even["sa-rl"]) == (24 if detector else 12) and len(even["pa-ad"]) == 4
+        assert len(even[below]) == (8 if detector else 4) and below in ("sa-rl_lr3e-4", "sa-rl_lr1e-4")
     # the reduced grid keeps the committed adversaries' names: a group's members are named as they were
     assert robust_rl.members("sa-rl", robust_rl.REDUCED["sa-rl"]) == ["sa-rl_lr3e-4", "sa-rl_lr3e-4_mean",
                                                                       "sa-rl_lr1e-3", "sa-rl_lr1e-3_mean"]
