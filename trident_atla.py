@@ -158,8 +158,8 @@ class Args:
     """the adversary's Adam learning rate of its policy (not annealed)"""
     adv_value_learning_rate: float = 3e-4
     """the adversary's Adam learning rate of its value network"""
-    adv_ent_coef: float = 1e-3
-    """the adversary's PPO entropy bonus"""
+    adv_ent_coef: float = 0.0
+    """the adversary's PPO entropy bonus (ATLA's 1e-3 drove its log-std to 3.2 in 4M steps here: docs/robustness.md)"""
     adv_clip_coef: float = 0.2
     """the adversary's PPO surrogate clipping"""
     adv_update_epochs: int = 10
