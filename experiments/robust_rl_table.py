@@ -30,7 +30,7 @@ RECURRENCE = [("TRIDENT (default)", "TRIDENT without LSTM (ff_ablation)"),  # th
               ("TRIDENT without detector (nodetect)", "TRIDENT without LSTM (ff_ablation)")]  # an LSTM, no detector
 COMPARISONS = [("TRIDENT (default)", "SB3 PPO (clean)"),  # does training under FGSM lift the worst case?
                ("TRIDENT mixture", "TRIDENT (default)"),  # and training under the mixture of attacks?
-               ("TRIDENT vs a learned adversary (trident_atla at fc153b9)", "TRIDENT (default)"),  # and against a learned one?
+               ("TRIDENT vs a learned adversary (trident_atla at fc153b9)", "TRIDENT (default)"),  # against a learned one?
                ("TRIDENT vs a learned adversary (trident_atla at fc153b9)", "TRIDENT mixture")]
 STUDY = [  # trident_atla on seed 1, one choice changed at a time: (what changed, victim, the training flags)
     ("nothing (the defaults)", "trident_atla_seed1_3M", ""),
@@ -172,7 +172,8 @@ def figure(table_json, png):
                 ([blind_worst_case(r) for r in rows], "tab:red", "blind worst case"))):
             x = i + (j - 0.5) * 0.3
             if values:
-                ax.bar(x, float(np.median(values)), width=0.28, color=color, alpha=0.35, label=label if i == 0 else None)
+                ax.bar(x, float(np.median(values)), width=0.28, color=color, alpha=0.35,
+                       label=label if i == 0 else None)
                 ax.scatter([x] * len(values), values, color=color, s=14, zorder=3)
     ax.set_xticks(range(len(models)))
     ax.set_xticklabels([textwrap.fill(m, 20) for m in models], fontsize=7)
