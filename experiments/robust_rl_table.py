@@ -30,7 +30,7 @@ RECURRENCE = [("TRIDENT (default)", "TRIDENT without LSTM (ff_ablation)"),  # th
               ("TRIDENT without detector (nodetect)", "TRIDENT without LSTM (ff_ablation)")]  # an LSTM, no detector
 COMPARISONS = [("TRIDENT (default)", "SB3 PPO (clean)"),  # does training under FGSM lift the worst case?
                ("TRIDENT mixture", "TRIDENT (default)"),  # and training under the mixture of attacks?
-               ("TRIDENT vs a learned adversary (trident_atla at fc153b9)", "TRIDENT (default)"),  # against a learned one?
+               ("TRIDENT vs a learned adversary (trident_atla at fc153b9)", "TRIDENT (default)"),  # a learned one?
                ("TRIDENT vs a learned adversary (trident_atla at fc153b9)", "TRIDENT mixture")]
 STUDY = [  # trident_atla on seed 1, one choice changed at a time: (what changed, victim, the training flags)
     ("nothing (the defaults)", "trident_atla_seed1_3M", ""),
