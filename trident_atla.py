@@ -137,7 +137,8 @@ class Args:
     kappa: float = 1.0
     """adaptive: weight of the detector penalty, maximise -V - kappa * max(0, logit), as eval.py's"""
 
-    # the learned adversary (ATLA; the defaults are config_halfcheetah_atla_lstm_sappo.json's)
+    # the learned adversary (ATLA; the defaults are config_halfcheetah_atla_lstm_sappo.json's but its policy's lr and
+    # entropy, which are adversary.py's strongest measured SA-RL configuration: docs/robustness.md)
     clean_share: float = 0.2
     """probability that an episode of the agent's phases is not attacked at all: the detector's clean steps"""
     adv_share: float = 1.0
@@ -154,12 +155,12 @@ class Args:
     """width of the adversary's two tanh layers (policy and value), as SB3's MlpPolicy and adversary.py"""
     adv_log_std_init: float = 0.0
     """initial log-std of the adversary's actions"""
-    adv_learning_rate: float = 1e-2
-    """the adversary's Adam learning rate of its policy (not annealed)"""
+    adv_learning_rate: float = 3e-4
+    """the adversary's Adam learning rate of its policy (not annealed; ATLA's 1e-2 widens its log-std: docs)"""
     adv_value_learning_rate: float = 3e-4
     """the adversary's Adam learning rate of its value network"""
     adv_ent_coef: float = 0.0
-    """the adversary's PPO entropy bonus (ATLA's 1e-3 drove its log-std to 3.2 in 4M steps here: docs/robustness.md)"""
+    """the adversary's PPO entropy bonus (ATLA's: 1e-3)"""
     adv_clip_coef: float = 0.2
     """the adversary's PPO surrogate clipping"""
     adv_update_epochs: int = 10
