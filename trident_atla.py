@@ -526,9 +526,9 @@ def adversary_gae(agent_rewards, bootstrap, values, starts, next_value, next_sta
 
 
 def adversary_update(adversary, optimizer, obs, actions, logprobs, advantages, returns, args):
-    """SB3's PPO, as adversary.py runs it, on the adversary's steps of one iteration, flat (N, ...): clipped
-    surrogate, entropy bonus, value loss (no value clipping), advantages normalized per minibatch, the gradient
-    clipped to --max-grad-norm. Returns the last losses."""
+    """PPO on the adversary's steps of one iteration, flat (N, ...), at adversary.py's settings: clipped surrogate,
+    entropy bonus, value loss (CleanRL's 0.5 MSE, no value clipping), advantages normalized per minibatch, the
+    gradient clipped to --max-grad-norm. Returns the last losses."""
     inds = np.arange(obs.shape[0])
     minibatch = obs.shape[0] // args.adv_num_minibatches
     for epoch in range(args.adv_update_epochs):
