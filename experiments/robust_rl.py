@@ -12,8 +12,8 @@ train writes <folder>/adversaries/<victim>__<config>.{pt,png} (the checkpoint st
 <victim>__<group>.log per group; a group whose adversaries are all there is skipped, and a group stopped part way
 resumes from its run folder, so a run can be stopped and started again. The even grid's convergence rule: a PPO
 group in which any adversary's victim return still fell by more than 5% of the victim's natural return (10
-episodes, <folder>/natural/) over its last 10% of steps trains on, all its members in step, to 2M steps, once; the
-table marks any that still fall. eval writes <folder>/<victim>.json (the
+episodes, <folder>/natural/) over its last 10% of steps trains on, all its members in step, to 2M steps, once.
+eval writes <folder>/<victim>.json (the
 protocol: eps 0.15 normalized, every step, 50 episodes) and <victim>_paper.json (raw eps 0.15 at p 0.3, the same
 episodes). table reads the reduced grid's files.
 """
@@ -124,40 +124,39 @@ def train(victims, grid_name, groups, jobs):
     missing, from its run folder's checkpoint if it has one."""
     folder = FOLDERS[grid_name]
     os.makedirs(os.path.join(folder, "adversaries"), exist_ok=True)
-    queue = []
+    queue, trained_on = [], set()  # queue: (victim, group, flags, configs, a budget to train on to or None)
     for victim in victims:
         for group, flags in grid(grid_name, victim).items():
             configs = members(group, flags)
             chosen = group in groups if groups else group not in EXTRA
             paths = [adversary_path(victim, c, folder) for c in configs]
             if chosen and not all(os.path.isfile(p) for p in paths):
-                queue.append((victim, group, flags, configs))
+                queue.append((victim, group, flags, configs, None))
             elif chosen and grid_name == "even" and to_train_on(victim, folder, configs, [
                     torch.load(p, weights_only=True) for p in paths]):
                 if glob.glob(os.path.join(RUNS, grid_name, f"{victim_name(victim)}__{group}", "*", "**", "run.pt"),
                              recursive=True):
-                    queue.append((victim, group, [*flags, "--total-timesteps", str(TRAIN_ON)], configs))
+                    queue.append((victim, group, flags, configs, TRAIN_ON))
+                    trained_on.add((victim, group))
                 else:
                     print(f"cannot train {victim_name(victim)} {group} on: its run folder is gone", flush=True)
-    running, trained_on = [], set()
+    running = []
     while queue or running:
         while queue and len(running) < jobs:
-            victim, group, flags, configs = queue.pop(0)
+            victim, group, flags, configs, budget = queue.pop(0)
             run_dir = os.path.join(RUNS, grid_name, f"{victim_name(victim)}__{group}")
             existing = sorted(glob.glob(os.path.join(run_dir, "*", "**", "adversary.pt"), recursive=True),
                               key=os.path.getmtime)[-1:]
             command = [sys.executable, os.path.join(ROOT, "adversary.py"), "--threads", "1"]
-            budget = [flags[len(flags) - 1 - flags[::-1].index("--total-timesteps") + 1]] \
-                if "--total-timesteps" in flags else []  # the last one given: a train-on's
-            command += ["--resume", existing[0], *(["--total-timesteps", *budget] if budget else [])] if existing \
+            command += ["--resume", existing[0], *(["--total-timesteps", str(budget)] if budget else [])] if existing \
                 else ["--victim", victim, *flags, "--output-dir", run_dir]
             log = open(os.path.join(folder, "adversaries", f"{victim_name(victim)}__{group}.log"), "a")
             print(f"start {victim_name(victim)} {group} ({len(configs)} adversaries)", flush=True)
-            running.append((victim, group, configs, run_dir, time.time(), subprocess.Popen(command, stdout=log,
-                                                                                            stderr=log)))
+            running.append((victim, group, flags, configs, run_dir, time.time(),
+                            subprocess.Popen(command, stdout=log, stderr=log)))
         time.sleep(5)
         for job in list(running):
-            victim, group, configs, run_dir, started, proc = job
+            victim, group, flags, configs, run_dir, started, proc = job
             if proc.poll() is None:
                 continue
             running.remove(job)
@@ -167,15 +166,16 @@ def train(victims, grid_name, groups, jobs):
             run = max(glob.glob(os.path.join(run_dir, "*", "")), key=os.path.getmtime)  # the run that finished
             done = [os.path.join(run, "adversary.pt")] if len(configs) == 1 else \
                 [os.path.join(run, label, "adversary.pt") for label, _ in group_labels(run)]
-            if grid_name == "even" and (victim, group) not in trained_on and to_train_on(
-                    victim, folder, configs, [torch.load(path, weights_only=True) for path in done]):
+            finished = [torch.load(path, weights_only=True) for path in done]
+            if grid_name == "even" and (victim, group) not in trained_on and to_train_on(victim, folder, configs,
+                                                                                           finished):
                 trained_on.add((victim, group))  # once
-                queue.insert(0, (victim, group, [*flags, "--total-timesteps", str(TRAIN_ON)], configs))
+                queue.insert(0, (victim, group, flags, configs, TRAIN_ON))
                 continue
-            for config, path in zip(configs, done):  # what is committed: each adversary at its last budget
+            for config, path, checkpoint in zip(configs, done, finished):  # committed: each at its last budget
                 target = adversary_path(victim, config, folder)
-                if not os.path.isfile(target) or torch.load(target, weights_only=True)["global_step"] < \
-                        torch.load(path, weights_only=True)["global_step"]:
+                if not os.path.isfile(target) or \
+                        torch.load(target, weights_only=True)["global_step"] < checkpoint["global_step"]:
                     strip(path, target)
                     os.replace(os.path.join(os.path.dirname(path), "curve.png"), target.replace(".pt", ".png"))
             print(f"done {victim_name(victim)} {group} in {(time.time() - started) / 60:.1f} min", flush=True)
