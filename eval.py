@@ -142,9 +142,11 @@ def load(path):
             fail(f"{path}: not a readable torch checkpoint ({type(e).__name__}: {first_line(e)})")
         import released  # a pickle that names foreign classes: a released agent, read with inert stand-ins, or refused
 
-        checkpoint = {"algo": released.ALGO, "env_id": released.ENV_ID, "args": {}, "released": released.read(path)}
-    if isinstance(checkpoint, dict) and "algo" not in checkpoint and "policy_model" in checkpoint:
-        checkpoint = {"algo": "released", "env_id": "HalfCheetah-v5", "args": {}, "released": checkpoint}  # in part
+        checkpoint = released.read(path)
+    if isinstance(checkpoint, dict) and "algo" not in checkpoint and "policy_model" in checkpoint:  # a released agent
+        import released
+
+        checkpoint = {"algo": released.ALGO, "env_id": released.ENV_ID, "args": {}, "released": checkpoint}
     if not isinstance(checkpoint, dict) or "algo" not in checkpoint:
         fail(f"{path}: not a checkpoint of this project (no 'algo' recorded)")
     algo = checkpoint["algo"]
@@ -900,7 +902,7 @@ def evaluate_checkpoint(args, path, agent, checkpoint, noise_std_at, pool, video
     if video:
         eps = (args.eps or [train.get("eps", 0.15)])[0]
         if args.attack[0] == "adversary" and adversaries:  # the adversary's own setting, as its row
-            eps, p_attack, space = rows[len(rows) - len(adversaries)][1:4]
+            eps, space, p_attack = adversary_setting(adversaries[0][2])
         setting = row_setting(agent, checkpoint["env_id"], args.attack[0], eps, p_attack, space, args.attack_steps,
                               noise_std_at(eps), args.seed, threshold, args.kappa, args.correct, repair_eps,
                               repair_space, args.step_scale, args.restarts, args.max_steps, frames=True,
