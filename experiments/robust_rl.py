@@ -13,9 +13,9 @@ train writes <folder>/adversaries/<victim>__<config>.{pt,png} (the checkpoint st
 resumes from its run folder, so a run can be stopped and started again. The even grid's convergence rule: a PPO
 group in which any adversary's victim return still fell by more than 5% of the victim's natural return (10
 episodes, <folder>/natural/) over its last 10% of steps trains on, all its members in step, to 2M steps, once.
-eval writes <folder>/<victim>.json (the
-protocol: eps 0.15 normalized, every step, 50 episodes) and <victim>_paper.json (raw eps 0.15 at p 0.3, the same
-episodes). table reads the reduced grid's files.
+eval writes <folder>/<victim>.json (the protocol: eps 0.15 normalized, every step, 50 episodes) and
+<victim>_paper.json (raw eps 0.15 at p 0.3, the same episodes). table writes results/tables/robust_rl.md from the
+reduced grid's files, or results/tables/robust_rl_even.md from the even grid's (--grid even).
 """
 import argparse
 import glob
@@ -26,6 +26,8 @@ import sys
 import time
 
 import torch
+
+from robust_rl_table import still_falling  # the table marks what the rule leaves still falling
 
 ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 sys.path.insert(0, ROOT)  # eval.py and adversary.py, imported where a victim is loaded or a group is named
@@ -53,9 +55,9 @@ REDUCED = {
 }
 EXTRA = ("sa-rl_lr3e-4_mean_2M", "sa-rl_lr3e-4_mean_2M_seed2")  # a longer budget, run on TRIDENT seed 1 only
 PAPER_ATTACKS = ["none", "fgsm", "random", "critic", "pgd", "mad"]
-# the convergence rule: an adversary whose victim's return still falls by more than FALL_SHARE of the natural return
-# over its last 10% of steps trains on to TRAIN_ON steps (its whole group, in step), once
-FALL_SHARE, TRAIN_ON = 0.05, 2_000_000
+# the convergence rule: an adversary whose victim's return still falls (robust_rl_table.still_falling: by more than 5%
+# of the natural return over its last 10% of steps) trains on to TRAIN_ON steps (its whole group, in step), once
+TRAIN_ON = 2_000_000
 
 
 def victim_name(path):
@@ -192,21 +194,6 @@ def natural_return(victim, folder):
         return json.load(f)["checkpoints"][0]["results"][0]["mean"]
 
 
-def still_falling(curve, natural):
-    """(whether, by how much): the mean victim return of the episodes that ended in the adversary's last 10% of steps,
-    against those of the 10% before, fell by more than FALL_SHARE of the natural return."""
-    points = [(s, r) for s, r in zip(curve["step"], curve["victim_return"]) if r is not None]
-    if not points:
-        return False, 0.0
-    end = points[-1][0]
-    last = [r for s, r in points if s > 0.9 * end]
-    before = [r for s, r in points if 0.8 * end < s <= 0.9 * end]
-    if not last or not before:
-        return False, 0.0
-    drop = sum(before) / len(before) - sum(last) / len(last)
-    return drop > FALL_SHARE * abs(natural), drop
-
-
 def to_train_on(victim, folder, configs, checkpoints):
     """The convergence rule for one group's adversaries (PPO kinds, below TRAIN_ON steps): True, with one line,
     if any of them is still falling."""
@@ -263,6 +250,6 @@ if __name__ == "__main__":
     elif args.step == "eval":
         evaluate([os.path.abspath(v) for v in args.victims], args.workers, FOLDERS[args.grid])
     else:
-        from robust_rl_table import main
+        from robust_rl_table import even_main, main
 
-        main()
+        even_main() if args.grid == "even" else main()

@@ -13,6 +13,7 @@ import re
 import textwrap
 
 import numpy as np
+import torch
 
 ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 OUT = os.path.join(ROOT, "results", "robust_rl")
@@ -40,6 +41,21 @@ STUDY = [  # trident_atla on seed 1, one choice changed at a time: (what changed
     ("eps in raw units", "trident_atla_raw_seed1_3M", "--attack-space raw"),
 ]
 GRADIENT = ("random", "critic", "pgd", "mad")
+EVEN = os.path.join(ROOT, "results", "robust_rl", "even")  # experiments/robust_rl.py --grid even writes here
+EVEN_TABLE = os.path.join(ROOT, "results", "tables", "robust_rl_even")
+RELEASED = {  # the robust-RL line's released agents (../shared/reference/released_models/): model -> file name
+    "vanilla PPO (MLP)": "model-ppo-halfcheetah",
+    "SA-PPO, convex (MLP)": "model-sappo-convex-halfcheetah",
+    "ATLA-PPO (MLP)": "model-atla-ppo-halfcheetah",
+    "vanilla PPO (LSTM)": "model-lstm-ppo-halfcheetah",
+    "ATLA-PPO (LSTM)": "model-lstm-atla-ppo-halfcheetah",
+    "ATLA-PPO (LSTM) + SA regularizer": "model-atla-lstm-sappo-halfcheetah",
+    "WocaR-PPO": "wocar-ppo-halfcheetah",
+    "WocaR-PPO (first upload)": "wocar-ppo-halfcheetah-first-release",
+}
+# the convergence rule: an adversary whose victim's return still falls by more than FALL_SHARE of the natural return
+# over its last 10% of steps trains on (experiments/robust_rl.py), and is marked in the table if it still falls
+FALL_SHARE = 0.05
 # why a victim's row is not there yet: no file in results/checkpoints, or its grid not finished
 NOT_RUN = {
     "grid": "not run yet: the victim is committed, its grid not finished; a grid has cost 35-182 core-minutes of "
@@ -154,7 +170,7 @@ def blind_worst_case(row):
     return min(a["mean"] for name, a in row["attacks"].items() if name != "sa-rl detector-aware")
 
 
-def figure(table_json, png):
+def figure(table_json, png, grid="the reduced grid"):
     """Each model's natural return and blind worst case, each seed a point and the median a bar, drawn from the
     table's JSON."""
     import matplotlib
@@ -163,10 +179,10 @@ def figure(table_json, png):
     import matplotlib.pyplot as plt
 
     with open(table_json) as f:
-        models = json.load(f)["models"]
-    fig, ax = plt.subplots(figsize=(9, 4))
+        models = {m: [r for r in rows if r is not None] for m, rows in json.load(f)["models"].items()}
+    models = {m: rows for m, rows in models.items() if rows}  # the measured ones
+    fig, ax = plt.subplots(figsize=(max(9, 0.75 * len(models)), 4))
     for i, (model, rows) in enumerate(models.items()):
-        rows = [r for r in rows if r is not None]
         for j, (values, color, label) in enumerate(((
                 [r["natural"] for r in rows], "tab:green", "natural"),
                 ([blind_worst_case(r) for r in rows], "tab:red", "blind worst case"))):
@@ -176,15 +192,160 @@ def figure(table_json, png):
                        label=label if i == 0 else None)
                 ax.scatter([x] * len(values), values, color=color, s=14, zorder=3)
     ax.set_xticks(range(len(models)))
-    ax.set_xticklabels([textwrap.fill(m, 20) for m in models], fontsize=7)
+    ax.set_xticklabels([textwrap.fill(m.replace(", released (v2-trained), measured here", " (released)"), 20)
+                        for m in models], fontsize=7)
+    ax.set_xlim(-0.6, max(len(models), 6) - 0.4)
     ax.axhline(0, color="black", lw=0.5)
     ax.set_ylabel("return, 50 episodes (median bar, seeds as points)", fontsize=8)
-    ax.set_title("HalfCheetah-v5, the robust-RL protocol (eps 0.15 normalized, every step), the reduced grid",
-                 fontsize=9)
+    ax.set_title(f"HalfCheetah-v5, the robust-RL protocol (eps 0.15 normalized, every step), {grid}", fontsize=9)
     ax.set_ylim(top=ax.get_ylim()[1] * 1.12)
     ax.legend(fontsize=8, ncol=2, loc="upper center")
     fig.tight_layout()
     fig.savefig(png, dpi=110)
+
+
+def still_falling(curve, natural):
+    """(whether, by how much): the mean victim return of the episodes that ended in the adversary's last 10% of steps,
+    against those of the 10% before, fell by more than FALL_SHARE of the natural return."""
+    points = [(s, r) for s, r in zip(curve["step"], curve["victim_return"]) if r is not None]
+    if not points:
+        return False, 0.0
+    end = points[-1][0]
+    last = [r for s, r in points if s > 0.9 * end]
+    before = [r for s, r in points if 0.8 * end < s <= 0.9 * end]
+    if not last or not before:
+        return False, 0.0
+    drop = sum(before) / len(before) - sum(last) / len(last)
+    return drop > FALL_SHARE * abs(natural), drop
+
+
+def even_row(name, folder=None):
+    """One victim under the even grid, from <folder>/<name>.json: each column's strongest row (mean and its standard
+    error over the episodes, the adversary, its steps, whether it still falls), the blind worst case (the detector-aware
+    column left out) and the worst case with it, and which learned adversaries still fall at the end of training."""
+    folder = folder or EVEN
+    path = os.path.join(folder, f"{name}.json")
+    if not os.path.isfile(path):
+        return None
+    with open(path) as f:
+        (entry,) = json.load(f)["checkpoints"]
+    natural = next(r for r in entry["results"] if r["attack"] == "none")
+    natural_file = os.path.join(folder, "natural", f"{name}.json")  # the 10 episodes the convergence rule used
+    rule_natural = (json.load(open(natural_file))["checkpoints"][0]["results"][0]["mean"]
+                    if os.path.isfile(natural_file) else natural["mean"])
+    recall = lambda r: ((r["detection"] or {}).get("calibrated") or {}).get("recall")  # noqa: E731
+    cells, falling, blind_count = {}, [], 0
+    for r in entry["results"]:
+        col, config, steps, falls = column(r), None, None, False
+        if col == "none":
+            continue
+        if r["attack"] == "adversary":
+            config = os.path.basename(r["adversary"]["path"])[:-3].split("__")[-1]
+            steps, blind_count = r["adversary"]["global_step"], blind_count + (not col.endswith("detector-aware"))
+            if r["adversary"]["kind"] != "rs":
+                checkpoint = torch.load(os.path.join(folder, "adversaries", os.path.basename(r["adversary"]["path"])),
+                                        weights_only=True)
+                falls = still_falling(checkpoint["curve"], rule_natural)[0]
+                falling += [config] if falls else []
+        cell = {"mean": r["mean"], "se": r["std"] / np.sqrt(r["episodes"]), "adversary": config, "steps": steps,
+                "still_falling": falls, "recall": recall(r)}
+        cells.setdefault(col, []).append(cell)
+    attacks = {col: {**min(found, key=lambda c: c["mean"]), "configs": len(found)} for col, found in cells.items()}
+    blind = min((c for c in attacks if c != "sa-rl detector-aware"), key=lambda c: attacks[c]["mean"])
+    worst = min(attacks, key=lambda c: attacks[c]["mean"])
+    return {"victim": name, "path": entry["path"], "natural": natural["mean"],
+            "natural_se": natural["std"] / np.sqrt(natural["episodes"]), "natural_lowest_episode": natural["worst"],
+            "episodes": natural["episodes"], "attacks": attacks, "blind_adversaries": blind_count,
+            "learned_adversaries": sum(c["configs"] for col, c in attacks.items() if col in ("rs", "sa-rl", "pa-ad",
+                                                                                           "sa-rl detector-aware")),
+            "still_falling": falling, "blind_worst_case": attacks[blind]["mean"], "blind_worst_attack": blind,
+            "worst_case": attacks[worst]["mean"], "worst_attack": worst,
+            "calibrated_threshold": entry["calibrated_threshold"], "minutes": even_cost(name, folder)}
+
+
+def even_cost(name, folder):
+    """Minutes here: the adversaries' training (each group's log: every run segment's seconds) and the evaluation."""
+    training = sum(float(x) for log in glob.glob(os.path.join(folder, "adversaries", f"{name}__*.log"))
+                   for x in re.findall(r"steps in ([0-9.]+) s", open(log).read()))
+    log = os.path.join(folder, f"{name}.log")
+    evaluation = sum(float(x) for x in re.findall(r"episodes in ([0-9.]+) s", open(log).read())) if os.path.isfile(
+        log) else 0.0
+    return {"adversaries": training / 60, "evaluation": evaluation / 60}
+
+
+def cell(a):
+    """mean ± standard error, marked when the adversary that reached it was still falling at the end of training."""
+    return f"{a['mean']:.0f} ± {a['se']:.0f}" + (" (still falling)" if a["still_falling"] else "")
+
+
+def even_main():
+    """results/tables/robust_rl_even.{md,json,png}: every row under the even grid."""
+    models = {**{m: [even_row(v) for v in victims] for m, victims in MODELS.items()},
+              **{f"{m}, released (v2-trained), measured here": [even_row(f)] for m, f in RELEASED.items()}}
+    names = {**MODELS, **{f"{m}, released (v2-trained), measured here": [f] for m, f in RELEASED.items()}}
+    lines = ["# The robust-RL table under the even grid", "",
+             "HalfCheetah-v5, eps 0.15 in each victim's running-normalized units, every step attacked, the victim's "
+             "mean action, the same 50 episodes for every row (`eval.py --protocol robust-rl`). Every victim gets "
+             "the same grid of learned adversaries (`experiments/robust_rl.py --grid even`; docs/robustness.md, "
+             "\"The grid\"): 23 blind ones (16 SA-RL, 4 PA-AD, 3 RS) and, for a victim with a detector, 16 "
+             "detector-aware SA-RL (kappa 3). A learned column is the lowest mean over its adversaries; each cell is "
+             "mean ± standard error over the 50 episodes; \"still falling\": that adversary's victim return still "
+             "fell by more than 5% of the natural return over its last 10% of steps, after the convergence rule's "
+             "train-on. \"not run\": no evaluation under this grid yet.", "",
+             "| model | seed | natural | " + " | ".join(COLUMNS[:-1]) + " | **blind worst case** (attack) | "
+             "sa-rl detector-aware | worst case with it | adversaries (still falling) |",
+             "| --- | --- | --- | " + " | ".join("---" for _ in COLUMNS[:-1]) + " | --- | --- | --- | --- |"]
+    for model, rows in models.items():
+        for seed, row in enumerate(rows, 1):
+            shown = seed if len(names[model]) > 1 else "-"
+            if row is None:
+                lines.append(f"| {model} | {shown} | not run | " + " | ".join("" for _ in COLUMNS) + " | | | |")
+                continue
+            a = row["attacks"]
+            blind = a[row["blind_worst_attack"]]["adversary"] or row["blind_worst_attack"]  # its config, if learned
+            aware = (cell(a["sa-rl detector-aware"]) if "sa-rl detector-aware" in a else
+                     "n/a (no detector)" if row["calibrated_threshold"] is None else "")
+            lines.append(f"| {model} | {shown} | {row['natural']:.0f} ± {row['natural_se']:.0f} | "
+                         + " | ".join(cell(a[c]) if c in a else "" for c in COLUMNS[:-1])
+                         + f" | **{row['blind_worst_case']:.0f}** ({blind}) | {aware} | "
+                         f"{row['worst_case']:.0f} ({row['worst_attack']}) | {row['learned_adversaries']} "
+                         f"({len(row['still_falling'])}) |")
+    lines += ["", "Recall of the detector at its calibrated threshold (1% of clean calibration steps flagged), of each "
+              "column's strongest adversary:", "", "| model | seed | " + " | ".join(COLUMNS) + " |",
+              "| --- | --- | " + " | ".join("---" for _ in COLUMNS) + " |"]
+    for model, rows in models.items():
+        for seed, row in enumerate(rows, 1):
+            if row is not None and row["calibrated_threshold"] is not None:
+                lines.append(f"| {model} | {seed} | " + " | ".join(fmt(row["attacks"][c]["recall"], True)
+                                                                   if c in row["attacks"] else "" for c in COLUMNS)
+                             + " |")
+    lines += ["", "The median agent of each model by blind worst case (a released agent is one file: itself):", "",
+              "| model | natural | blind worst case | worst case with the detector-aware attack | seeds | file |",
+              "| --- | --- | --- | --- | --- | --- |"]
+    medians = {}
+    for model, rows in models.items():
+        done = sorted([r for r in rows if r is not None], key=lambda r: r["blind_worst_case"])
+        if done:
+            m = medians[model] = done[(len(done) - 1) // 2]
+            lines.append(f"| {model} | {m['natural']:.0f} | {m['blind_worst_case']:.0f} ({m['blind_worst_attack']}) "
+                         f"| {m['worst_case']:.0f} | {len(done)} of {len(rows)} | "
+                         f"results/robust_rl/even/{m['victim']}.json |")
+    lines += ["", "Quoted, not measured here: the published figures (HalfCheetah-v2 on MuJoCo 1.5, their own suites "
+              "and grids):", "", "| method | natural | worst case | source |", "| --- | --- | --- | --- |"]
+    lines += [f"| {method} (v2) | {natural:g} | {worst:g} | {source} |" for method, natural, worst, source in PUBLISHED]
+    spent = [r["minutes"] for rows in models.values() for r in rows if r is not None]
+    lines += ["", f"Cost here: {sum(m['adversaries'] for m in spent):.0f} core-minutes of adversary training and "
+              f"{sum(m['evaluation'] for m in spent):.0f} minutes of evaluation for the {len(spent)} row(s) measured "
+              "(this 2-core machine, one core per process, another beside it)."]
+    os.makedirs(os.path.dirname(EVEN_TABLE), exist_ok=True)
+    with open(f"{EVEN_TABLE}.md", "w") as f:
+        f.write("\n".join(lines) + "\n")
+    with open(f"{EVEN_TABLE}.json", "w") as f:
+        json.dump({"models": models, "median": {m: r["victim"] for m, r in medians.items()},
+                   "published_v2": PUBLISHED, "columns": COLUMNS}, f, indent=1)
+    figure(f"{EVEN_TABLE}.json", f"{EVEN_TABLE}.png", "the even grid")
+    print("\n".join(lines))
+    print(f"\nwrote {EVEN_TABLE}.md, {EVEN_TABLE}.json and {EVEN_TABLE}.png")
 
 
 def main():

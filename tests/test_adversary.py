@@ -483,6 +483,48 @@ def test_still_falling_compares_the_last_tenth_of_steps_with_the_tenth_before():
     assert robust_rl.still_falling(gaps, 1000.0) == (False, 40.0)  # 40 is under 50
 
 
+def test_the_even_table_marks_still_falling_adversaries_and_keeps_the_detector_aware_one_out_of_the_blind_worst(
+        tmp_path, monkeypatch):
+    sys.path.insert(0, os.path.join(os.path.dirname(script("eval.py")), "experiments"))
+    import robust_rl_table
+
+    folder, steps = tmp_path / "even", list(range(1, 101))
+    (folder / "adversaries").mkdir(parents=True)
+    curves = {"sa-rl_lr1e-3": [1000.0] * 90 + [500.0] * 10, "sa-rl_lr1e-3_kappa3": [1000.0] * 100,  # falling, flat
+              "pa-ad_lr3e-4": [1000.0] * 100}
+    for config, returns in curves.items():
+        torch.save({"curve": {"step": steps, "victim_return": returns}}, folder / "adversaries" / f"v__{config}.pt")
+
+    def row(attack, mean, std, config=None, kind=None, kappa=0.0):
+        adversary = config and {"path": f"/elsewhere/v__{config}.pt", "kind": kind, "kappa": kappa,
+                                "global_step": 100}
+        return {"attack": attack, "mean": mean, "std": std, "episodes": 50, "worst": mean - 1, "adversary": adversary,
+                "detection": {"calibrated": {"recall": 0.5}}}
+
+    results = [row("none", 6000.0, 100.0), row("random", 5000.0, 50.0),
+               row("adversary", 2000.0, 700.0, "sa-rl_lr1e-3", "sa-rl"),
+               row("adversary", 1500.0, 70.0, "sa-rl_lr1e-3_kappa3", "sa-rl", 3.0),
+               row("adversary", 3000.0, 10.0, "pa-ad_lr3e-4", "pa-ad")]
+    (folder / "v.json").write_text(json.dumps({"checkpoints": [{"path": "v.pt", "calibrated_threshold": 0.1,
+                                                                 "results": results}]}))
+    built = robust_rl_table.even_row("v", str(folder))
+    assert built["blind_worst_case"] == 2000.0 and built["blind_worst_attack"] == "sa-rl"
+    assert built["worst_case"] == 1500.0 and built["worst_attack"] == "sa-rl detector-aware"
+    assert built["attacks"]["sa-rl"]["se"] == pytest.approx(700.0 / np.sqrt(50)) and built["natural_se"] == \
+        pytest.approx(100.0 / np.sqrt(50))
+    assert built["still_falling"] == ["sa-rl_lr1e-3"] and built["attacks"]["sa-rl"]["still_falling"]
+    assert built["blind_adversaries"] == 2 and built["learned_adversaries"] == 3
+    # the whole table: the row under its model, the others not run, the picture drawn from the JSON
+    monkeypatch.setattr(robust_rl_table, "EVEN", str(folder))
+    monkeypatch.setattr(robust_rl_table, "EVEN_TABLE", str(tmp_path / "table"))
+    monkeypatch.setitem(robust_rl_table.MODELS, "TRIDENT (default)", ["v", "absent", "absent"])
+    robust_rl_table.even_main()
+    markdown = (tmp_path / "table.md").read_text()
+    assert "| TRIDENT (default) | 1 | 6000 ± 14 |" in markdown and "2000 ± 99 (still falling)" in markdown
+    assert "| TRIDENT (default) | 2 | not run |" in markdown and "**2000** (sa-rl_lr1e-3)" in markdown
+    assert (tmp_path / "table.png").stat().st_size > 10000
+
+
 def test_the_even_grid_trains_a_still_falling_group_on_from_where_it_stopped(tiny_checkpoints, tmp_path, monkeypatch,
                                                                               capsys):
     sys.path.insert(0, os.path.join(os.path.dirname(script("eval.py")), "experiments"))
