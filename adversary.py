@@ -11,7 +11,6 @@
 # flag (--learning-rate 1e-3 3e-3 1e-2 --victim-actions sample mean: K = 6) and each member of the cross product
 # is written as its own checkpoint, runs/<run>/<label>/adversary.pt (runs/<run>/adversary.pt when K = 1).
 # `python eval.py VICTIM --protocol robust-rl --adversary ADV.pt` evaluates one.
-import hashlib
 import itertools
 import math
 import os
@@ -27,10 +26,10 @@ import torch
 import torch.nn as nn
 import torch.nn.functional as F
 
+import episodes
 import plumbing
-
-ALGO = "adversary"
-KINDS = ("sa-rl", "pa-ad", "rs")
+from attacks import ADVERSARY_ALGO as ALGO
+from attacks import KINDS, QNet, attack_scale, pa_ad_delta
 RUN_STATE = "run.pt"  # in the run folder: what --resume restores of a PPO run (every member's training state)
 # the per-configuration flags (a list each; a run's members are their cross product) -> their name in a label
 PER_CONFIG = {"learning_rate": "lr", "value_learning_rate": "vlr", "ent_coef": "ent", "clip_coef": "clip",
@@ -164,137 +163,15 @@ def check_args(args):
 
 def load_victim(path):
     """The victim as eval.py loads it (one line and exit 2 on a bad file), and what an adversary records of it."""
-    import eval as eval_py
-
-    victim, checkpoint = eval_py.load(path)
-    with open(path, "rb") as f:
-        sha256 = hashlib.sha256(f.read()).hexdigest()
-    info = {"path": path, "sha256": sha256, "algo": checkpoint["algo"], "env_id": checkpoint["env_id"],
+    victim, checkpoint = episodes.load(path)
+    info = {"path": path, "sha256": checkpoint["sha256"], "algo": checkpoint["algo"], "env_id": checkpoint["env_id"],
             "obs_dim": victim.obs_dim, "act_dim": victim.act_dim}
     return victim.eval(), info
 
 
 def normalized_ball(victim, eps):
     """The eps ball in the victim's running-normalized units, as a radius per raw dimension (eval.py's)."""
-    import eval as eval_py
-
-    return eval_py.attack_scale(victim, eps, None, "normalized")[0]
-
-
-def victim_mean_action(victim, obs_raw, state, start):
-    return victim.action_dist(victim.step_lstm(victim.normalize(obs_raw), state, start)[0]).mean
-
-
-def pa_ad_delta(victim, obs_raw, state, start, radius, direction, start_noise):
-    """PA-AD's actor: one FGSM step on the victim's policy toward the director's direction d (B, act_dim). From
-    delta0 = start_noise * radius / 10 (start_noise U(-1, 1), (B, obs_dim)), with change = mu(s + delta0) - mu(s),
-    delta = radius * sign(grad (cos(change, d) + |change|)): the step that turns the action toward d (maximised;
-    the published MuJoCo code has this sign flipped)."""
-    with torch.no_grad():
-        clean_mean = victim_mean_action(victim, obs_raw, state, start)
-    with torch.enable_grad():
-        delta0 = (start_noise * radius / 10).requires_grad_(True)
-        change = victim_mean_action(victim, obs_raw + delta0, state, start) - clean_mean
-        objective = F.cosine_similarity(change, direction, dim=-1) + change.norm(dim=-1)
-        (grad,) = torch.autograd.grad(objective.sum(), delta0)
-    return radius * grad.sign()
-
-
-class QNet(nn.Module):
-    """Robust Sarsa's Q(s, a) of the victim's policy: an MLP of two tanh layers on the normalized observation and
-    the action."""
-
-    def __init__(self, obs_dim, act_dim, hidden=64):
-        super().__init__()
-        self.net = nn.Sequential(nn.Linear(obs_dim + act_dim, hidden), nn.Tanh(), nn.Linear(hidden, hidden), nn.Tanh(),
-                                 nn.Linear(hidden, 1))
-
-    def forward(self, obs_norm, action):
-        return self.net(torch.cat([obs_norm, action], -1)).squeeze(-1)
-
-    def bounds(self, obs_norm, action, radius):
-        """Interval bounds (lb, ub) of Q(s, a') over |a' - a|_inf <= radius (interval bound propagation): a Linear
-        maps centre c and half-width r to W c + b and |W| r; tanh is monotone, so it maps the ends."""
-        low = torch.cat([obs_norm, action - radius], -1)
-        high = torch.cat([obs_norm, action + radius], -1)
-        for layer in self.net:
-            if isinstance(layer, nn.Linear):
-                centre, half = layer((low + high) / 2), (high - low) / 2 @ layer.weight.abs().T
-                low, high = centre - half, centre + half
-            else:
-                low, high = layer(low), layer(high)
-        return low.squeeze(-1), high.squeeze(-1)
-
-
-def rs_delta(victim, q, obs_raw, state, start, radius, start_noise, steps=10):
-    """Robust Sarsa's attack: PGD of `steps` signed steps of radius / steps that lowers Q(s, mu(s_hat)), s the clean
-    observation, from start_noise * radius (U(-1, 1)); the last iterate."""
-    obs_norm, delta = victim.normalize(obs_raw).detach(), start_noise * radius
-    with torch.enable_grad():
-        for _ in range(steps):
-            x = (obs_raw + delta).requires_grad_(True)
-            objective = -q(obs_norm, victim_mean_action(victim, x, state, start).clamp(-1, 1))
-            (grad,) = torch.autograd.grad(objective.sum(), x)
-            delta = torch.max(torch.min(delta + radius / steps * grad.sign(), radius), -radius).detach()
-    return delta
-
-
-class LearnedAttack:
-    """What eval.py needs of an adversary checkpoint: delta(...) of a block of lanes, deterministic (the policy's
-    mean; the random starts from each lane's own generator)."""
-
-    def __init__(self, checkpoint):
-        self.kind, self.hidden = checkpoint["kind"], checkpoint["hidden"]
-        obs_dim, out_dim = checkpoint["obs_dim"], checkpoint["out_dim"]
-        state = checkpoint["state_dict"]
-        if self.kind == "rs":
-            self.net = QNet(obs_dim, out_dim, self.hidden)
-            self.net.load_state_dict(state)
-        else:  # the policy mean of SB3's MlpPolicy, as plain layers (tested equal to SB3's)
-            self.net = nn.Sequential(nn.Linear(obs_dim, self.hidden), nn.Tanh(), nn.Linear(self.hidden, self.hidden),
-                                     nn.Tanh(), nn.Linear(self.hidden, out_dim))
-            self.net.load_state_dict({"0.weight": state["mlp_extractor.policy_net.0.weight"],
-                                      "0.bias": state["mlp_extractor.policy_net.0.bias"],
-                                      "2.weight": state["mlp_extractor.policy_net.2.weight"],
-                                      "2.bias": state["mlp_extractor.policy_net.2.bias"],
-                                      "4.weight": state["action_net.weight"], "4.bias": state["action_net.bias"]})
-        self.net.eval()
-
-    def delta(self, victim, obs_raw, state, start, radius, start_noise, steps=10):
-        """(B, obs_dim) raw units, |delta_i| <= radius_i. start_noise: U(-1, 1) (B, obs_dim), used by pa-ad and rs;
-        steps: rs's PGD steps."""
-        if self.kind == "rs":
-            return rs_delta(victim, self.net, obs_raw, state, start, radius, start_noise, steps)
-        with torch.no_grad():
-            action = self.net(victim.normalize(obs_raw)).clamp(-1, 1)  # what the clipped Box action would be
-        if self.kind == "sa-rl":
-            return radius * action  # s + eps * hardtanh(a), in normalized units
-        return pa_ad_delta(victim, obs_raw, state, start, radius, action, start_noise)
-
-
-def load_adversary(path, victims=()):
-    """(LearnedAttack, checkpoint) of an adversary.pt, read once as data; one line and exit 2 on a damaged file or
-    one trained for another env or observation size than any of victims, each (env_id, obs_dim, act_dim)."""
-    try:
-        checkpoint = torch.load(path, map_location="cpu", weights_only=True)
-    except Exception as e:
-        plumbing.fail(f"--adversary {path}: not a readable adversary checkpoint ({type(e).__name__})")
-    if not isinstance(checkpoint, dict) or checkpoint.get("algo") != ALGO or checkpoint.get("kind") not in KINDS:
-        plumbing.fail(f"--adversary {path}: not an adversary checkpoint (adversary.py writes them)")
-    trained_for = checkpoint.get("victim", {})
-    for env_id, obs_dim, act_dim in victims:
-        if trained_for.get("env_id") != env_id:
-            plumbing.fail(f"--adversary {path}: trained against a {trained_for.get('env_id')} victim, not {env_id}")
-        if checkpoint.get("obs_dim") != obs_dim or trained_for.get("act_dim") != act_dim:
-            plumbing.fail(f"--adversary {path}: made for {checkpoint.get('obs_dim')} observation and "
-                          f"{trained_for.get('act_dim')} action dims, the victim has {obs_dim} and {act_dim}")
-    try:
-        attack = LearnedAttack(checkpoint)
-    except (KeyError, RuntimeError, TypeError, ValueError) as e:
-        plumbing.fail(f"--adversary {path}: its weights do not fit ({type(e).__name__})")
-    if not all(torch.isfinite(p).all() for p in attack.net.parameters()):
-        plumbing.fail(f"--adversary {path}: holds non-finite weights")
-    return attack, checkpoint
+    return attack_scale(victim, eps, None, "normalized")[0]
 
 
 # ---- the trainer: K PPO adversaries of one kind in one process, against one victim ----
@@ -506,11 +383,9 @@ class VictimEnvs:
 
 def calibrated_threshold(victim, env_id, args):
     """The logit threshold eval.py calibrates at (its default calibration seeds), or 0 without calibration."""
-    import eval as eval_py
-
     if not hasattr(victim, "detect") or args.calibration_episodes == 0:
         return 0.0
-    return eval_py.calibrate(victim, env_id, args.calibration_episodes, 2_000_000, args.calibration_fpr,
+    return episodes.calibrate(victim, env_id, args.calibration_episodes, 2_000_000, args.calibration_fpr,
                              progress=False)
 
 

@@ -279,9 +279,9 @@ def evaluate_sequences(agent, unroll, obs_norm, starts, actions, init_state):
     return features, dist.log_prob(actions).sum(-1), dist.entropy().sum(-1), agent.get_value(features)
 
 
-def load_agent(path):
-    """Rebuild an Agent from a checkpoint (data only: weights_only=True). Returns (agent, checkpoint)."""
-    return plumbing.load_agent(path, ALGO, Agent)
+def load_agent(path, checkpoint=None):
+    """Rebuild an Agent from a checkpoint (data only: weights_only=True). Returns (agent, checkpoint). checkpoint: the file's dict if it is read already."""
+    return plumbing.load_agent(path, ALGO, Agent, checkpoint)
 
 
 if __name__ == "__main__":

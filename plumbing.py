@@ -111,18 +111,20 @@ def check_env(env_id):
         fail(f"--env-id {env_id}: observation space {obs_space} is not a flat Box")
 
 
-def check_render(env_id, flag="--capture-video"):
-    """One line, not a traceback, where MuJoCo cannot render here (headless: MUJOCO_GL=egl)."""
+def check_render(env_id, flag="--capture-video", **make):
+    """One line, not a traceback, where MuJoCo cannot render here (headless: MUJOCO_GL=egl). make: gym.make's
+    rendering kwargs (default: render_mode rgb_array)."""
     try:
         with warnings.catch_warnings():  # GLFW's warning would make the one line two
             warnings.simplefilter("ignore")
-            env = gym.make(env_id, render_mode="rgb_array")
+            env = gym.make(env_id, **(make or dict(render_mode="rgb_array")))
             env.reset(seed=0)
             env.render()
             env.close()
     except Exception as e:
         print(f"{os.path.basename(sys.argv[0] or 'python')}: error: {flag}: {env_id} cannot render here "
-              f"({type(e).__name__}); for headless rendering set MUJOCO_GL=egl", file=sys.stderr, flush=True)
+              f"({type(e).__name__}: {(str(e).splitlines() or [''])[0][:120]}); for headless rendering set "
+              "MUJOCO_GL=egl", file=sys.stderr, flush=True)
         os._exit(2)  # not sys.exit: a half-made GL context's finalizers would print tracebacks on the way out
 
 
@@ -281,17 +283,19 @@ def restore_state(state, optimizer, envs, attack_rng):
     attack_rng.bit_generator.state = state["attack_rng"]
 
 
-def load_checkpoint(path, algo):
-    """A checkpoint of algo, read as data only (weights_only=True); ValueError if it is another script's."""
-    checkpoint = torch.load(path, map_location="cpu", weights_only=True)
+def load_checkpoint(path, algo, checkpoint=None):
+    """A checkpoint of algo, read as data only (weights_only=True) unless given already read; ValueError if it is
+    another script's."""
+    checkpoint = torch.load(path, map_location="cpu", weights_only=True) if checkpoint is None else checkpoint
     if not isinstance(checkpoint, dict) or checkpoint.get("algo") != algo:
         raise ValueError(f"{path} is not a {algo} checkpoint")
     return checkpoint
 
 
-def load_agent(path, algo, Agent):
-    """Rebuild a TRIDENT-family Agent from its checkpoint. Returns (agent in eval mode, checkpoint)."""
-    checkpoint = load_checkpoint(path, algo)
+def load_agent(path, algo, Agent, checkpoint=None):
+    """Rebuild a TRIDENT-family Agent from its checkpoint (the file's dict, if read already). Returns (agent in eval
+    mode, checkpoint)."""
+    checkpoint = load_checkpoint(path, algo, checkpoint)
     clip_obs = checkpoint.get("clip_obs", 10.0)  # checkpoints from before clip_obs was saved used 10
     log_std_init = checkpoint["args"]["log_std_init"]
     agent = Agent(checkpoint["obs_dim"], checkpoint["act_dim"], checkpoint["hidden"], log_std_init, clip_obs)

@@ -16,6 +16,8 @@ state zero at an episode's start; the value network has the same body with its o
 The agents were trained on HalfCheetah-v2 (MuJoCo 1.5); here they run on HalfCheetah-v5, the mean action clipped to
 [-1, 1] by the env, as their authors evaluated them (--deterministic).
 """
+import io
+
 import numpy as np
 import torch
 import torch.nn as nn
@@ -59,11 +61,12 @@ def allowed_globals():
             np._core.multiarray.scalar, np.ndarray, np.dtype, *dtypes]
 
 
-def read(path):
-    """The file's dict, read as data; one line and exit 2 if it is not a released agent or asks for more."""
+def read(path, data=None):
+    """The file's dict, read as data (from its bytes, if read already); one line and exit 2 if it is not a released
+    agent or asks for more."""
     try:
         with torch.serialization.safe_globals(allowed_globals()):
-            released = torch.load(path, map_location="cpu", weights_only=True)
+            released = torch.load(path if data is None else io.BytesIO(data), map_location="cpu", weights_only=True)
     except Exception as e:
         unsupported = "Unsupported global: GLOBAL "
         asked = str(e).split(unsupported)[-1].split(" ")[0] if unsupported in str(e) else None

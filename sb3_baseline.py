@@ -129,11 +129,12 @@ def restore(checkpoint, model, vec_normalize):
     plumbing.restore_rng(state)
 
 
-def load_agent(path):
-    """Rebuild SB3's policy from a checkpoint (data only: weights_only=True). Returns (agent, checkpoint)."""
+def load_agent(path, checkpoint=None):
+    """Rebuild SB3's policy from a checkpoint (data only: weights_only=True). Returns (agent, checkpoint). checkpoint:
+    the file's dict if it is read already."""
     from stable_baselines3.common.policies import ActorCriticPolicy
 
-    checkpoint = plumbing.load_checkpoint(path, ALGO)
+    checkpoint = plumbing.load_checkpoint(path, ALGO, checkpoint)
     env = gym.make(checkpoint["env_id"])
     policy_kwargs = {k: v for k, v in checkpoint["policy_kwargs"].items() if k != "activation_fn"}
     policy = ActorCriticPolicy(env.observation_space, env.action_space, lambda _: 0.0, activation_fn=nn.ReLU,

@@ -570,9 +570,9 @@ def save_adversary(path, adversary, args, victim_path, obs_dim, act_dim, global_
     }, path)
 
 
-def load_agent(path):
-    """Rebuild an Agent from a checkpoint (data only: weights_only=True). Returns (agent, checkpoint)."""
-    return plumbing.load_agent(path, ALGO, Agent)
+def load_agent(path, checkpoint=None):
+    """Rebuild an Agent from a checkpoint (data only: weights_only=True). Returns (agent, checkpoint). checkpoint: the file's dict if it is read already."""
+    return plumbing.load_agent(path, ALGO, Agent, checkpoint)
 
 
 if __name__ == "__main__":

@@ -66,10 +66,10 @@ def victim_floor(path, lanes, repeats=300):
     """Steps per second of the victim's forward alone, `lanes` envs at a time."""
     import torch
 
-    import eval as eval_py
+    import episodes
 
     torch.set_num_threads(1)
-    victim = eval_py.load(path)[0].eval()
+    victim = episodes.load(path)[0].eval()
     obs, state, start = torch.randn(lanes, victim.obs_dim), victim.zero_state(lanes), torch.zeros(lanes)
     with torch.no_grad():
         for _ in range(20):

@@ -20,7 +20,8 @@ import torch
 
 ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 sys.path.insert(0, ROOT)
-import eval as evaluation  # noqa: E402
+import attacks  # noqa: E402
+import episodes  # noqa: E402
 import trident_mixture  # noqa: E402
 
 
@@ -55,18 +56,18 @@ def main():
     if args.episodes < 1 or args.steps < 5:
         sys.exit("attack_strength.py: error: --episodes must be >= 1 and --steps >= 5")
     torch.set_num_threads(1)
-    agent, checkpoint = evaluation.load(args.checkpoint)
+    agent, checkpoint = episodes.load(args.checkpoint)
     train = checkpoint["args"]
     obs, state = states(agent, checkpoint["env_id"], args.episodes, args.steps, 5, 1_000_000)
     start = torch.zeros(obs.shape[0])
-    radius = evaluation.attack_scale(agent, train.get("eps", 0.15), None, train.get("attack_space", "raw"))[0]
+    radius = attacks.attack_scale(agent, train.get("eps", 0.15), None, train.get("attack_space", "raw"))[0]
 
     def value(x):
         with torch.no_grad():
             return agent.get_value(agent.step_lstm(agent.normalize(x), state, start)[0])
 
     clean = value(obs)
-    seen = {kind: evaluation.attack_observation(kind, agent, obs, state, start, radius) for kind in
+    seen = {kind: attacks.attack_observation(kind, agent, obs, state, start, radius) for kind in
             ("fgsm", "pgd", "critic")}
     if hasattr(agent, "lstm") and hasattr(trident_mixture.Agent, "step_lstm_cell"):
         agent.step_lstm_cell = trident_mixture.Agent.step_lstm_cell.__get__(agent)  # the cell perturb steps with

@@ -17,7 +17,8 @@ import numpy as np
 import tyro
 
 sys.path.insert(0, os.path.dirname(os.path.dirname(os.path.abspath(__file__))))
-import eval as evaluation  # noqa: E402
+import attacks  # noqa: E402
+import episodes  # noqa: E402
 
 PITCH, VELOCITY = 1, 8
 
@@ -56,14 +57,14 @@ def describe(run):
 
 
 def main(args):
-    agent, ckpt = evaluation.load(args.checkpoint)
+    agent, ckpt = episodes.load(args.checkpoint)
     eps = ckpt["args"]["eps"] if args.eps is None else args.eps
     rows, traces = [], []
-    radius, noise = evaluation.attack_scale(agent, eps, eps / 2, ckpt["args"]["attack_space"])
-    setting = evaluation.Setting(ckpt["env_id"], args.attack, args.seed, radius, ckpt["args"]["p_attack"],
-                                 noise=noise, record=True)
+    radius, noise = attacks.attack_scale(agent, eps, eps / 2, ckpt["args"]["attack_space"])
+    setting = episodes.Setting(env_id=ckpt["env_id"], kind=args.attack, seed=args.seed, radius=radius,
+                               p_attack=ckpt["args"]["p_attack"], noise=noise, record=True)
     for k in args.episodes:  # episode k in its own lane of its own block: the very episode eval.py ran
-        run = evaluation.run_episodes(agent, setting, k + 1, args.block_size, indices=[k], progress=False)[0]
+        run = episodes.run_episodes(agent, setting, k + 1, args.block_size, indices=[k], progress=False)[0]
         row, pitch, velocity = describe(run)
         rows.append({"episode": k, **row})
         traces.append((k, pitch, velocity))

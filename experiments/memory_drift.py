@@ -29,7 +29,8 @@ import tyro
 
 sys.path.insert(0, os.path.dirname(os.path.dirname(os.path.abspath(__file__))))
 import adversary as adversary_py  # noqa: E402
-import eval as evaluation  # noqa: E402
+import attacks  # noqa: E402
+import episodes  # noqa: E402
 
 MODES = ("attacked", "current input only", "memory only")
 PROFILE_STEPS = (0, 1, 2, 5, 10, 20, 50, 100, 200, 500, 999)
@@ -84,8 +85,8 @@ def run_block(agent, env_id, attack, learned, radius, mode, block, block_size, e
         while any(running):
             attacked = torch.tensor([run and mask_rngs[lane].random() < 1.0 for lane, run in enumerate(running)])
             state = clean_memory if mode == "current input only" else memory
-            seen = evaluation.attack_observation(attack, agent, obs, state, start, radius, attacked, generators,
-                                                 adversary=learned)
+            seen = attacks.attack_observation(attack, agent, obs, state, start, radius, attacked, generators,
+                                              adversary=learned)
             seen_norm, clean_norm = agent.normalize(seen), agent.normalize(obs)
             h_seen, next_memory = agent.step_lstm(seen_norm, memory, start)  # the perturbation, into the memory
             h_clean, next_clean = agent.step_lstm(clean_norm, clean_memory, start)  # the clean trajectory's memory
@@ -140,15 +141,15 @@ def summarize(blocks):
 def main(args):
     for name, value in (("--episodes", args.episodes), ("--block-size", args.block_size)):
         if value < 1:
-            evaluation.fail(f"{name} must be >= 1, got {value}")
+            episodes.fail(f"{name} must be >= 1, got {value}")
     if not 0 <= args.eps < float("inf"):
-        evaluation.fail(f"--eps must be a finite number >= 0, got {args.eps}")
+        episodes.fail(f"--eps must be a finite number >= 0, got {args.eps}")
     torch.set_num_threads(1)
-    agent, checkpoint = evaluation.load(args.checkpoint)
+    agent, checkpoint = episodes.load(args.checkpoint)
     learned = adversary_py.load_adversary(args.adversary, [(checkpoint["env_id"], agent.obs_dim, agent.act_dim)])[0] \
         if args.adversary else None
     attack = "adversary" if learned else args.attack
-    radius, _ = evaluation.attack_scale(agent, args.eps, None, "normalized")
+    radius, _ = attacks.attack_scale(agent, args.eps, None, "normalized")
     blocks = range((args.episodes + args.block_size - 1) // args.block_size)
     report = dict(checkpoint=args.checkpoint, algo=checkpoint["algo"], adversary=args.adversary, attack=attack,
                   eps=args.eps, episodes=args.episodes, seed=args.seed, block_size=args.block_size, runs={})

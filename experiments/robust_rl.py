@@ -67,9 +67,9 @@ def victim_name(path):
 def victim_kind(path):
     """(recurrent or feed-forward, whether it has a detection head): what the grid's learning rates and its
     detector-aware configurations depend on."""
-    import eval as eval_py
+    import episodes
 
-    agent = eval_py.load(path)[0]
+    agent = episodes.load(path)[0]
     recurrent = any(isinstance(module, torch.nn.LSTM) for module in agent.modules())
     return "recurrent" if recurrent else "feed-forward", hasattr(agent, "detect")
 

@@ -15,6 +15,8 @@ import torch
 from conftest import run_eval_in_process, script
 
 import adversary
+import attacks
+import episodes
 import eval as eval_py
 
 TINY = ["--num-envs", "2", "--num-steps", "64", "--num-minibatches", "2", "--update-epochs", "1",
@@ -39,7 +41,7 @@ def tiny_adversaries(tiny_checkpoints, tmp_path_factory):
 
 
 def victim_and_state(checkpoint, lanes=4):
-    victim, _ = eval_py.load(checkpoint)
+    victim, _ = episodes.load(checkpoint)
     obs = torch.as_tensor(np.random.default_rng(0).normal(size=(lanes, victim.obs_dim)), dtype=torch.float32)
     return victim, obs, victim.zero_state(lanes), torch.ones(lanes)
 
@@ -47,9 +49,9 @@ def victim_and_state(checkpoint, lanes=4):
 @pytest.mark.parametrize("kind", ["random", "critic", "pgd", "mad", "sa-rl", "pa-ad", "rs"])
 def test_each_protocol_attack_stays_in_the_normalized_eps_ball(kind, tiny_checkpoints, tiny_adversaries):
     victim, obs, state, start = victim_and_state(tiny_checkpoints["trident_ppo_lstm"])
-    radius, _ = eval_py.attack_scale(victim, 0.15, None, "normalized")
-    learned = adversary.load_adversary(tiny_adversaries[kind])[0] if kind in adversary.KINDS else None
-    seen = eval_py.attack_observation("adversary" if learned else kind, victim, obs, state, start, radius,
+    radius, _ = attacks.attack_scale(victim, 0.15, None, "normalized")
+    learned = attacks.load_adversary(tiny_adversaries[kind])[0] if kind in attacks.KINDS else None
+    seen = attacks.attack_observation("adversary" if learned else kind, victim, obs, state, start, radius,
                                       adversary=learned)
     in_normalized_units = (seen - obs) / torch.sqrt(victim.obs_var + 1e-8)
     assert in_normalized_units.abs().max() <= 0.15 * (1 + 1e-5) and (seen != obs).any()
@@ -130,7 +132,7 @@ def test_kappa_penalizes_exactly_the_steps_the_detector_flags_at_its_calibrated_
     victim, _, _, _ = victim_and_state(tiny_checkpoints["trident_ppo_lstm"])
     args = SimpleNamespace(calibration_episodes=2, calibration_fpr=0.01)
     threshold = adversary.calibrated_threshold(victim, "HalfCheetah-v5", args)
-    assert threshold == eval_py.calibrate(victim, "HalfCheetah-v5", 2, 2_000_000, 0.01, progress=False)
+    assert threshold == episodes.calibrate(victim, "HalfCheetah-v5", 2, 2_000_000, 0.01, progress=False)
     envs = victim_envs(victim, [0.0, 3.0], threshold=threshold, n=2, episode=6, eps=1.0)
     envs.reset()
     flagged_steps = scored_steps = 0
@@ -179,11 +181,11 @@ def test_pa_ads_fgsm_step_turns_the_victims_action_toward_the_direction(tiny_che
     radius = adversary.normalized_ball(victim, 0.15)
     direction = torch.randn(64, victim.act_dim, generator=torch.Generator().manual_seed(0))
     noise = torch.rand(64, victim.obs_dim, generator=torch.Generator().manual_seed(1)) * 2 - 1
-    delta = adversary.pa_ad_delta(victim, obs, state, start, radius, direction, noise)
+    delta = attacks.pa_ad_delta(victim, obs, state, start, radius, direction, noise)
     assert (delta.abs() <= radius * (1 + 1e-6)).all()
     with torch.no_grad():
-        clean = adversary.victim_mean_action(victim, obs, state, start)
-        change = [adversary.victim_mean_action(victim, obs + d, state, start) - clean for d in (delta, -delta)]
+        clean = attacks.victim_mean_action(victim, obs, state, start)
+        change = [attacks.victim_mean_action(victim, obs + d, state, start) - clean for d in (delta, -delta)]
         cos = [torch.nn.functional.cosine_similarity(c, direction, dim=-1) for c in change]
     assert cos[0].mean() > 0.3 and (cos[0] > cos[1]).float().mean() > 0.9
 
@@ -214,7 +216,7 @@ def test_a_runs_members_are_the_cross_product_of_the_per_configuration_flags():
 
 def test_interval_bounds_contain_q_at_sampled_points():
     torch.manual_seed(0)
-    q = adversary.QNet(17, 6, 64)
+    q = attacks.QNet(17, 6, 64)
     obs, action, radius = torch.randn(32, 17), torch.rand(32, 6) * 2 - 1, 0.3
     low, high = q.bounds(obs, action, radius)
     for _ in range(50):
@@ -236,7 +238,7 @@ def test_the_plain_layers_eval_runs_are_sb3s_policy_mean(tiny_adversaries):
     policy.load_state_dict(checkpoint["state_dict"])
     obs = torch.randn(8, 17)
     with torch.no_grad():
-        torch.testing.assert_close(adversary.LearnedAttack(checkpoint).net(obs),
+        torch.testing.assert_close(attacks.LearnedAttack(checkpoint).net(obs),
                                    policy.get_distribution(obs).distribution.mean)
     assert checkpoint["kappa"] == 0.5 and checkpoint["threshold"] != 0.0  # calibrated, as eval.py calibrates
 

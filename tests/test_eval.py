@@ -1,4 +1,5 @@
 import json
+import os
 import sys
 
 import numpy as np
@@ -6,8 +7,11 @@ import pytest
 import torch
 
 from conftest import run_eval_in_process, run_in_process, script
+import attacks
+import episodes
 import eval as eval_py
-from eval import attack_observation, attack_scale, detection_metrics, run_episodes
+from attacks import attack_observation, attack_scale
+from episodes import detection_metrics, run_episodes
 from trident_ppo_lstm import Agent, fgsm_attack
 
 OBS_DIM, ACT_DIM, B, EPS = 17, 6, 8, 0.15
@@ -92,7 +96,7 @@ def lane_generators(seed=0):
     return [torch.Generator().manual_seed(seed + lane) for lane in range(B)]
 
 
-@pytest.mark.parametrize("kind", [k for k in eval_py.ATTACKS if k != "adversary"])  # learned: test_adversary.py
+@pytest.mark.parametrize("kind", [k for k in attacks.ATTACKS if k != "adversary"])  # learned: test_adversary.py
 @pytest.mark.parametrize("space", ["raw", "normalized"])
 def test_every_attack_stays_in_the_eps_ball_and_leaves_unattacked_lanes_alone(agent, kind, space):
     radius, noise = attack_scale(agent, EPS, 1.0, space)
@@ -210,7 +214,7 @@ def trained_states(n=48):
     """(obs, state, start) of n steps of a clean episode of the committed seed-1 TRIDENT checkpoint."""
     import gymnasium as gym
 
-    agent, _ = eval_py.load(script("results/checkpoints/paper_trident_ppo_lstm_seed1_2M.pt"))
+    agent, _ = episodes.load(script("results/checkpoints/paper_trident_ppo_lstm_seed1_2M.pt"))
     env = gym.make("HalfCheetah-v5")
     obs, _ = env.reset(seed=3)
     state, rows = agent.zero_state(1), []
@@ -248,20 +252,20 @@ def test_the_iterative_attacks_inner_steps_are_the_agents_own_lstm_step(module):
     obs, state, _ = inputs()
     start = torch.tensor([0.0, 1.0] * (B // 2))
     with torch.no_grad():
-        own = eval_py._features(agent, obs, state, start)
-    cell = eval_py._cell_features_fn(agent, state, start)
+        own = attacks._features(agent, obs, state, start)
+    cell = attacks._cell_features_fn(agent, state, start)
     with torch.no_grad():
         torch.testing.assert_close(cell(obs), own, rtol=0, atol=1e-6)
-        torch.testing.assert_close(eval_py._inner_step_features(agent, obs, state, start, own)(obs), cell(obs),
+        torch.testing.assert_close(attacks._inner_step_features(agent, obs, state, start, own)(obs), cell(obs),
                                    rtol=0, atol=0)  # the cell, not the agent's step
     radius = torch.full((OBS_DIM,), EPS)
     for kind in ("fgsm", "pgd", "mad"):
         cell = attack_observation(kind, agent, obs, state, start, radius, generators=lane_generators())
-        eval_py._cell_features_fn, keep = (lambda *a: None), eval_py._cell_features_fn  # force nn.LSTM's step
+        attacks._cell_features_fn, keep = (lambda *a: None), attacks._cell_features_fn  # force nn.LSTM's step
         try:
             plain = attack_observation(kind, agent, obs, state, start, radius, generators=lane_generators())
         finally:
-            eval_py._cell_features_fn = keep
+            attacks._cell_features_fn = keep
         torch.testing.assert_close(cell, plain, rtol=0, atol=1e-5)
 
 
@@ -273,13 +277,13 @@ def test_an_agent_whose_step_is_not_its_lstm_cell_is_attacked_through_its_own_st
     own = agent.step_lstm
     agent.step_lstm = lambda obs_norm, lstm_state, episode_start: own(2 * obs_norm, lstm_state, episode_start)
     with torch.no_grad():
-        edited = eval_py._features(agent, obs, state, start)
+        edited = attacks._features(agent, obs, state, start)
     with torch.no_grad():
-        torch.testing.assert_close(eval_py._inner_step_features(agent, obs, state, start, edited)(obs), edited,
+        torch.testing.assert_close(attacks._inner_step_features(agent, obs, state, start, edited)(obs), edited,
                                    rtol=0, atol=0)  # its own step: the cell would give other features
-        assert not torch.allclose(eval_py._cell_features_fn(agent, state, start)(obs), edited, atol=1e-3)
+        assert not torch.allclose(attacks._cell_features_fn(agent, state, start)(obs), edited, atol=1e-3)
     ff = ff_ablation.Agent(OBS_DIM, ACT_DIM, hidden=32)
-    assert eval_py._cell_features_fn(ff, ff.zero_state(B), start) is None
+    assert attacks._cell_features_fn(ff, ff.zero_state(B), start) is None
 
 
 # ---- the CLI on a tiny real checkpoint (in-process; episodes cut short with --max-steps) ----
@@ -291,8 +295,8 @@ def tiny_checkpoint(tiny_checkpoints):
 
 def test_eval_of_a_tiny_checkpoint_writes_every_field(tiny_checkpoint, tmp_path, capsys):
     out = tmp_path / "out" / "table.json"
-    attacks = [a for a in eval_py.ATTACKS if a != "adversary"]  # learned attacks: test_adversary.py
-    code, stdout, stderr = run_eval([tiny_checkpoint, "--attack", *attacks, "--episodes", "2", "--max-steps", "40",
+    names = [a for a in attacks.ATTACKS if a != "adversary"]  # learned attacks: test_adversary.py
+    code, stdout, stderr = run_eval([tiny_checkpoint, "--attack", *names, "--episodes", "2", "--max-steps", "40",
                                      "--attack-steps", "2", "--calibration-episodes", "1", "--workers", "1",
                                      "--json", str(out)], capsys)
     assert code == 0, stderr
@@ -302,7 +306,7 @@ def test_eval_of_a_tiny_checkpoint_writes_every_field(tiny_checkpoint, tmp_path,
     (entry,) = report["checkpoints"]
     assert entry["algo"] == "trident_ppo_lstm" and entry["global_step"] == 1024
     assert isinstance(entry["calibrated_threshold"], float)
-    assert [r["attack"] for r in entry["results"]] == attacks
+    assert [r["attack"] for r in entry["results"]] == names
     for r in entry["results"]:
         assert len(r["returns"]) == 2 and r["lengths"] == [40, 40] and r["block_size"] == 25
         assert r["eps"] == 0.15 and r["attack_space"] == "raw"
@@ -403,13 +407,13 @@ def test_the_episode_set_is_the_first_indices_whatever_ends_first():
     (in its own lane of its own block, the others padding), whichever ends first."""
     agent = Agent(11, 3, hidden=16)
     radius = attack_scale(agent, 0.1, None, "raw")[0]
-    setting = eval_py.Setting("Hopper-v5", "fgsm", 77, radius, 0.5)
+    setting = episodes.Setting(env_id="Hopper-v5", kind="fgsm", seed=77, radius=radius, p_attack=0.5)
     together = run_episodes(agent, setting, 6, block_size=4, progress=False)
     assert len({r["length"] for r in together}) > 1  # unequal lengths: the case that biased the old sample
     for k in (1, 4):
         (alone,) = run_episodes(agent, setting, 6, block_size=4, indices=[k], progress=False)
         assert alone["ret"] == together[k]["ret"] and alone["logits"] == together[k]["logits"]
-    pool = eval_py.make_pool(2)
+    pool = episodes.make_pool(2)
     try:  # two worker processes, blocks finishing in any order
         pooled = run_episodes(agent, setting, 6, block_size=4, progress=False, pool=pool)
     finally:
@@ -424,7 +428,8 @@ def test_record_keeps_each_steps_true_observation_and_changes_nothing_else():
     import gymnasium as gym
 
     agent = Agent(11, 3, hidden=16)
-    setting = eval_py.Setting("Hopper-v5", "fgsm", 5, attack_scale(agent, 0.1, None, "raw")[0], 0.5)
+    setting = episodes.Setting(env_id="Hopper-v5", kind="fgsm", seed=5, radius=attack_scale(agent, 0.1, None, "raw")[0],
+                               p_attack=0.5)
     plain = run_episodes(agent, setting, 2, progress=False)
     recorded = run_episodes(agent, dataclasses.replace(setting, record=True), 2, progress=False)
     assert [r["ret"] for r in recorded] == [r["ret"] for r in plain] and plain[0]["observations"] == []
@@ -459,7 +464,7 @@ def test_bad_checkpoint_exits_nonzero_with_one_line(tmp_path, tiny_checkpoint, m
 
 def test_an_agent_without_a_detector_is_evaluated_with_detection_left_empty():
     """Ablations and SB3 baselines have no detect(): returns are reported, detection is None."""
-    from eval import evaluate
+    from episodes import evaluate
 
     class NoDetector:  # the agent interface eval drives, minus detect()
         def __init__(self, agent):
@@ -474,9 +479,34 @@ def test_an_agent_without_a_detector_is_evaluated_with_detection_left_empty():
 
 
 def test_a_checkpoint_whose_script_is_missing_gets_one_line(tmp_path, tiny_checkpoint, monkeypatch, capsys):
-    monkeypatch.setitem(eval_py.SCRIPTS, "ghost_algo", "no_such_script_here")
+    monkeypatch.setitem(episodes.SCRIPTS, "ghost_algo", "no_such_script_here")
     edited_checkpoint(tiny_checkpoint, tmp_path / "ghost.pt", lambda c: c.update(algo="ghost_algo"))
     with pytest.raises(SystemExit) as exit_info:
-        eval_py.load(str(tmp_path / "ghost.pt"))
+        episodes.load(str(tmp_path / "ghost.pt"))
     assert exit_info.value.code == 2
     assert "algo 'ghost_algo' needs no_such_script_here.py, which is not in this project" in capsys.readouterr().err
+
+
+def test_the_evaluation_side_imports_in_one_direction_and_nothing_imports_the_command_line():
+    """Every import between the project's modules (top-level, inside functions, and the scripts episodes.load reaches
+    by name) points one way: no circle, and eval.py, the command line, is imported by nothing."""
+    import ast
+
+    root = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
+    folders = [root, os.path.join(root, "experiments"), os.path.join(root, "benchmarks")]
+    modules = {os.path.splitext(f)[0]: os.path.join(d, f) for d in folders for f in os.listdir(d) if f.endswith(".py")}
+    graph = {}
+    for name, path in modules.items():
+        tree = ast.parse(open(path).read())
+        found = {a.name.split(".")[0] for n in ast.walk(tree) if isinstance(n, ast.Import) for a in n.names}
+        found |= {n.module.split(".")[0] for n in ast.walk(tree) if isinstance(n, ast.ImportFrom) and n.module}
+        graph[name] = found & set(modules) - {name}
+    graph["episodes"] |= set(episodes.SCRIPTS.values())  # importlib.import_module(SCRIPTS[algo])
+    assert not any("eval" in targets for targets in graph.values()), {n for n, t in graph.items() if "eval" in t}
+    assert {"attacks", "episodes"} <= graph["eval"] and "eval" not in graph["adversary"]
+
+    def reaches(start, goal, seen):
+        return any(t == goal or (t not in seen and not seen.add(t) and reaches(t, goal, seen)) for t in graph[start])
+
+    circles = [name for name in graph if reaches(name, name, set())]
+    assert not circles, circles

@@ -288,16 +288,17 @@ def test_the_table1_and_strong_attack_tables_are_recomputed_from_the_committed_f
 def test_memory_drift_reruns_evals_attacked_episodes_and_a_feed_forward_agent_has_no_memory(tiny_checkpoints):
     """experiments/memory_drift.py: its attacked run gives eval.py's returns to the bit; for a feed-forward agent
     its "memory only" run is the clean run and its "current input only" run the attacked one."""
-    import eval as eval_py
+    import attacks
+    import episodes
     import memory_drift
 
     for name in ("trident_ppo_lstm", "ff_ablation"):
         report = memory_drift.main(memory_drift.Args(checkpoint=tiny_checkpoints[name], attack="random", episodes=3,
                                                      block_size=2, max_steps=30))
-        agent, _ = eval_py.load(tiny_checkpoints[name])
-        radius, _ = eval_py.attack_scale(agent, 0.15, None, "normalized")
-        returns = {kind: [r["ret"] for r in eval_py.run_episodes(
-            agent, eval_py.Setting(env_id="HalfCheetah-v5", kind=kind, seed=1_000_000, radius=radius, p_attack=1.0,
+        agent, _ = episodes.load(tiny_checkpoints[name])
+        radius, _ = attacks.attack_scale(agent, 0.15, None, "normalized")
+        returns = {kind: [r["ret"] for r in episodes.run_episodes(
+            agent, episodes.Setting(env_id="HalfCheetah-v5", kind=kind, seed=1_000_000, radius=radius, p_attack=1.0,
                                    max_steps=30), 3, block_size=2, progress=False)] for kind in ("random", "none")}
         runs, drift = report["runs"], report["drift"]
         assert runs["attacked"]["returns"] == returns["random"]

@@ -8,7 +8,8 @@ import numpy as np
 import pytest
 import torch
 
-import eval as eval_py
+import attacks
+import episodes
 import trident_mixture as mixture
 from conftest import parse_and_check, run_eval_in_process, run_in_process, script
 
@@ -174,13 +175,13 @@ def test_project_repairs_into_the_eps_ball_around_what_arrived_and_predict_takes
     agent, obs, _, _ = live_agent()
     radius = torch.full((1, OBS_DIM), 0.15)
     obs_norm, obs_pred = agent.normalize(obs[:1]), agent.normalize(obs[:1] + 5 * torch.randn(1, OBS_DIM))
-    assert torch.equal(eval_py.repair("predict", agent, obs_pred, obs_norm, radius), obs_pred)
-    projected = eval_py.repair("project", agent, obs_pred, obs_norm, radius)
+    assert torch.equal(episodes.repair("predict", agent, obs_pred, obs_norm, radius), obs_pred)
+    projected = episodes.repair("project", agent, obs_pred, obs_norm, radius)
     raw_shift = (projected - obs_norm) * torch.sqrt(agent.obs_var + 1e-8)
     assert torch.all(raw_shift.abs() <= 0.15 + 1e-5) and torch.allclose(raw_shift.abs(), torch.full_like(raw_shift,
                                                                                                        0.15))
     near = obs_norm + 0.01  # a prediction already inside the ball is taken as it is
-    assert torch.equal(eval_py.repair("project", agent, near, obs_norm, radius), near)
+    assert torch.equal(episodes.repair("project", agent, near, obs_norm, radius), near)
 
 
 @pytest.fixture
@@ -189,13 +190,13 @@ def trident_checkpoint(tiny_checkpoints):
 
 
 def test_a_step_is_repaired_exactly_where_the_detector_flags_it(trident_checkpoint):
-    agent, _ = eval_py.load(trident_checkpoint)
-    radius = eval_py.attack_scale(agent, 0.15, None, "raw")[0]
+    agent, _ = episodes.load(trident_checkpoint)
+    radius = attacks.attack_scale(agent, 0.15, None, "raw")[0]
 
     def run(correct, threshold):
-        setting = eval_py.Setting("HalfCheetah-v5", "fgsm", 7, radius, 0.3, threshold=threshold, correct=correct,
-                                  repair_radius=radius, max_steps=200)
-        return eval_py.run_episodes(agent, setting, 1, progress=False)
+        setting = episodes.Setting(env_id="HalfCheetah-v5", kind="fgsm", seed=7, radius=radius, p_attack=0.3,
+                                   threshold=threshold, correct=correct, repair_radius=radius, max_steps=200)
+        return episodes.run_episodes(agent, setting, 1, progress=False)
 
     (plain,), (never,) = run("none", 0.0), run("project", float("inf"))
     assert never["corrected"] == 0 and never["ret"] == plain["ret"] and never["logits"] == plain["logits"]

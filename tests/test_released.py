@@ -11,7 +11,7 @@ import torch
 from conftest import run_eval_in_process
 
 import adversary
-import eval as eval_py
+import episodes
 import released
 
 HIDDEN, OBS, ACT = 64, 17, 6
@@ -78,7 +78,7 @@ def normalized(x):
 def test_a_released_mlp_policy_is_its_weights_by_hand(tmp_path):
     policy, value = write_released(tmp_path / "mlp.model", recurrent=False)
     assert not any(name.startswith(("policy_gradients", "gym.")) for name in sys.modules)  # nothing of theirs loaded
-    agent, checkpoint = eval_py.load(str(tmp_path / "mlp.model"))
+    agent, checkpoint = episodes.load(str(tmp_path / "mlp.model"))
     assert checkpoint["algo"] == "released" and checkpoint["env_id"] == "HalfCheetah-v5" and not agent.recurrent
     x = np.random.default_rng(0).normal(size=(5, OBS)) * 3
     w = {k: v.double().numpy() for k, v in policy.items()}
@@ -109,7 +109,7 @@ def lstm_by_hand(w, prefix, x, h, c):
 
 def test_a_released_lstm_policy_is_its_weights_by_hand_and_forgets_at_an_episode_start(tmp_path):
     policy, value = write_released(tmp_path / "lstm.model", recurrent=True)
-    agent, _ = eval_py.load(str(tmp_path / "lstm.model"))
+    agent, _ = episodes.load(str(tmp_path / "lstm.model"))
     assert agent.recurrent
     w = {k: v.double().numpy() for k, v in policy.items()}
     xs = np.random.default_rng(1).normal(size=(3, 4, OBS)) * 3

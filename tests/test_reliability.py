@@ -12,7 +12,7 @@ import torch
 from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
 
-import eval as eval_py
+import episodes
 from conftest import parse_and_check, run_in_process, run_script, script
 
 TRIDENT_FAMILY = ["trident_ppo_lstm", "nodetect_ablation", "ff_ablation", "trident_mixture"]
@@ -210,7 +210,7 @@ def test_eval_refuses_every_damaged_checkpoint_in_one_line(real_checkpoint, corr
         except Exception:
             pass
     with pytest.raises(SystemExit) as exit_info:
-        eval_py.load(str(path))
+        episodes.load(str(path))
     err = capsys.readouterr().err
     assert exit_info.value.code == 2 and len(err.strip().splitlines()) == 1 and "Traceback" not in err, err
 
