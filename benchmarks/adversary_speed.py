@@ -1,7 +1,7 @@
 """The learned adversary's training speed: the batched trainer (adversary.py) against the Stable-Baselines3 one it
 replaced, side by side in one run, with the floors beside them.
 
-    python benchmarks/adversary_speed.py --steps 20480 --json results/adversary_speed.json
+    python benchmarks/adversary_speed.py --steps 20480 --json results/speed/adversary_speed.json
 
 Every run is its own process on one torch thread, with the published PPO settings (16 envs x 128 steps, 10 epochs
 of 32 minibatches, a 64-64 tanh MLP, SA-RL, eps 0.15 normalized, no calibration, no checkpoints): the SB3 trainer

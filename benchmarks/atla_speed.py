@@ -1,7 +1,7 @@
 """trident_atla.py's training speed against its first version, side by side: both at their defaults, one core
 each, started together, so that each sees the same machine.
 
-    python benchmarks/atla_speed.py --steps 40960 --json results/atla_speed.json
+    python benchmarks/atla_speed.py --steps 40960 --json results/speed/atla_speed.json
 
 The first version runs from a git worktree of --baseline (the commit before ATLA's recipe). SPS is env steps per
 second as each script prints it at its last iteration (imports and env construction outside it), the adversary's

@@ -1,7 +1,7 @@
 """Side-by-side training speed on HalfCheetah-v5: TRIDENT against SB3 PPO and sb3-contrib RecurrentPPO.
 
     python benchmarks/bench.py                      # 16,384 steps each, 2 threads, 3 rounds
-    python benchmarks/bench.py --repeats 5 --json results/benchmark.json --main /tmp/main_checkout
+    python benchmarks/bench.py --repeats 5 --json results/speed/benchmark.json --main /tmp/main_checkout
 
 One invocation runs, one after another, each in its own process, for the same env steps and threads:
 random-action stepping of the vector env TRIDENT steps (make_envs: the floor) and of the bare

@@ -1,6 +1,6 @@
 """eval.py's speed side by side with an older eval.py (a worktree of another commit), on one checkpoint.
 
-    python benchmarks/eval_speed.py --json results/eval_speed.json
+    python benchmarks/eval_speed.py --json results/speed/eval_speed.json
     python benchmarks/eval_speed.py --baseline 004144c --attacks fgsm pgd --episodes 200 --baseline-episodes 200 40
 
 Each entry is one eval.py command line, timed wall-clock from launch to exit (imports, worker start-up and the

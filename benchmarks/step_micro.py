@@ -1,6 +1,6 @@
 """Micro-timings behind accel/'s two pieces: one rollout step and one update minibatch, readable against accel.
 
-    python benchmarks/step_micro.py [--threads 2] [--json results/step_micro.json]
+    python benchmarks/step_micro.py [--threads 2] [--json results/speed/step_micro.json]
 
 The rollout step: the script's rollout_step (statistics, autograd FGSM, LSTM step, Normal draw) against
 accel.RolloutStep (one C call), 8 envs, hidden 256, 3 of 8 envs attacked. The minibatch: the forward and

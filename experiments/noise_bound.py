@@ -1,6 +1,6 @@
 """How well can a per-step detector tell eval.py's `random` attack from its `gaussian` sensor noise?
 
-    python experiments/noise_bound.py --json results/detector/noise_bound.json
+    python experiments/noise_bound.py --json results/evaluations/noise_bound.json
 
 random: delta uniform in the eps box; gaussian: delta ~ N(0, noise_std^2) per dim, clipped to the box. Give the
 detector the perturbation itself (a perfect prediction of the next observation), one step at a time. The

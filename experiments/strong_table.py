@@ -1,8 +1,8 @@
 """The gradient attacks on the same episodes as clean: today's eval.py (strong pgd, critic, mad, adaptive,
 adaptive-mad) beside the attacks of eval.py up to 004144c (the sweep's `strong` label), per model.
 
-    python experiments/strong_table.py results/strong_pgd/default_seed1.json results/strong_pgd/default_seeds23.json \
-        --out results/tables/strong_pgd
+    python experiments/strong_table.py results/evaluations/strong_pgd/default_seed1.json \
+        results/evaluations/strong_pgd/default_seeds23.json --out results/tables/strong_pgd
 
 Each new file is an eval.py report whose attacks include `none`, over the same episode indices as the attacks, so
 "vs clean" is the change of the mean return on the same episodes. The old rows come from

@@ -1,8 +1,8 @@
 """Table 1 evaluated again with today's eval.py (blocks of lanes), set beside the numbers the batch-of-one eval.py
 gave the same models (results/sweeps/paper/<job>/eval_main.json).
 
-    python experiments/table1_reeval.py results/table1_blocks/trident.json results/table1_blocks/sb3.json \
-        --out results/tables/table1_reeval
+    python experiments/table1_reeval.py results/evaluations/table1_blocks/trident.json \
+        results/evaluations/table1_blocks/sb3.json --out results/tables/table1_reeval
 
 Each model is matched to its old evaluation by script and training seed. Per model and attack: the old and new
 mean ± std over the same 200 episode indices, the difference, and whether the new mean lies inside the old

@@ -1,8 +1,8 @@
 """The study behind the PPO defaults of trident_ppo_lstm.py (defaults chosen by measurement).
 
     python experiments/tune_defaults.py --round 1            # train + score each variant (sweep 'tuning')
-    python experiments/tune_defaults.py --round 1 --report   # table results/tuning/round1.json and its plot
-    python experiments/tune_defaults.py --round 0 --report   # every round: results/tuning/trials.json and .png
+    python experiments/tune_defaults.py --round 1 --report   # results/sweeps/tuning/rounds/round1.json and its plot
+    python experiments/tune_defaults.py --round 0 --report   # all rounds: results/sweeps/tuning/rounds/trials.{json,png}
 
 A small explicit grid, one knob changed at a time from the defaults, on training seeds the reported tables do not
 use, each trial scored by eval.py on held-out episode seeds (3,000,000 + k; the reported tables use 1,000,000 + k):
@@ -65,7 +65,7 @@ def report(round_):
     todo = jobs_of(round_) if round_ else [job for r in sorted(ROUNDS) for job in jobs_of(r)]
     rows = [score(job) for job in todo if (Path(job["folder"]) / "job.json").exists()]
     stem = f"round{round_}" if round_ else "trials"
-    out = Path("results/tuning")
+    out = Path("results/sweeps/tuning/rounds")
     out.mkdir(parents=True, exist_ok=True)
     with open(out / f"{stem}.json", "w") as f:
         json.dump({"score_eval": SCORE_EVAL, "failed_below": FAILED_BELOW, "trials": rows}, f, indent=1)

@@ -264,7 +264,7 @@ def test_the_table1_and_strong_attack_tables_are_recomputed_from_the_committed_f
     import strong_table
     import table1_reeval
 
-    results = Path(ROOT) / "results"
+    results = Path(ROOT) / "results" / "evaluations"
     monkeypatch.setattr(sys, "argv", ["table1_reeval.py", str(results / "table1_blocks" / "trident.json"),
                                       str(results / "table1_blocks" / "sb3.json"), "--out", str(tmp_path / "t1")])
     table1_reeval.main()

@@ -1,6 +1,7 @@
 """How far is the TBPTT recompute from the policy that acted? (the --tbptt-init choice)
 
-    python benchmarks/tbptt_mismatch.py runs/<run>/trident.pt [--steps 512] [--json results/tbptt_mismatch.json]
+    python experiments/tbptt_mismatch.py runs/<run>/trident.pt [--steps 512] \
+        [--json results/evaluations/tbptt_mismatch.json]
 
 Rolls a trained agent out as training does (8 envs, FGSM at its training eps and p_attack, sampled
 actions, full-history LSTM state), then recomputes the action distribution over the same
