@@ -22,6 +22,18 @@ import plumbing
 
 Attack = Literal["fgsm", "pgd", "critic", "mad", "random", "gaussian", "adaptive", "adaptive-mad", "adversary", "none"]
 ATTACKS = get_args(Attack)  # eval.py's --attack names
+SPECS = {  # each name, what it is (k: --attack-steps)
+    "fgsm": "one signed step of eps on -V (the paper's training attack, Alg. 1 l.7-8)",
+    "pgd": "Madry's PGD on -V: k steps of step_scale * eps / k from s (restarts from uniform starts), best iterate",
+    "critic": "the robust-RL suite's PGD on -V: k steps of eps / k from a U(+-eps/10) start, last iterate",
+    "mad": "SA-PPO's attack: PGD on KL(pi(s) || pi(s_hat)) from s +- (eps/10) sign(noise), best iterate",
+    "random": "uniform in the eps ball",
+    "gaussian": "sensor noise N(0, noise_std), clipped to the ball, at every step, labelled clean",
+    "adaptive": "pgd minus kappa * max(0, logit - threshold): the best iterate the detector does not flag",
+    "adaptive-mad": "mad with adaptive's detector penalty",
+    "adversary": "a learned attack (adversary.py's checkpoint: SA-RL's policy, PA-AD's director, robust Sarsa's Q)",
+    "none": "no attack",
+}
 ITERATIVE = ("pgd", "critic", "mad", "adaptive", "adaptive-mad")  # the signed-gradient ascents of iterative_attack
 KINDS = ("sa-rl", "pa-ad", "rs")  # the learned attacks adversary.py trains
 ADVERSARY_ALGO = "adversary"  # the algo an adversary.py checkpoint records

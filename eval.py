@@ -32,9 +32,9 @@ class Args:
     checkpoints: tyro.conf.Positional[List[str]] = field(default_factory=list)
     """checkpoint files"""
     attack: List[attacks.Attack] = field(default_factory=lambda: ["fgsm", "none"])
-    """attacks, one row each (fgsm: the training attack; pgd: Madry's, best iterate; critic: the robust-RL suite's
-    PGD on V; adaptive, adaptive-mad: pgd and mad that also keep the detector quiet; adversary: one row per
-    --adversary; none)"""
+    """attacks, one row each (attacks.SPECS says what each is; fgsm: the training attack; pgd: Madry's, best iterate;
+    critic: the robust-RL suite's PGD on V; adaptive, adaptive-mad: pgd and mad that also keep the detector quiet;
+    adversary: one row per --adversary; none)"""
     adversary: List[str] = field(default_factory=list)
     """learned attacks (adversary.py's checkpoints: sa-rl, pa-ad, rs), one row each under --attack adversary"""
     protocol: Optional[Literal["robust-rl"]] = None

@@ -120,7 +120,7 @@ class Args:
     attacks: Tuple[Literal["fgsm", "pgd", "random", "mad", "adaptive"], ...] = ("fgsm", "pgd", "random", "mad")
     """each attacked step draws one of these, uniformly (the paper: fgsm only; adaptive: pgd that keeps the
     detector's logit under 0). pgd and mad take k steps of eps/k from a uniform start in the ball and keep the last
-    iterate (eval.py's up to commit 004144c), weaker than eval.py's pgd now (docs/detector.md)"""
+    iterate (eval.py's up to commit 004144c), weaker than eval.py's --attack pgd now (docs/detector.md)"""
     eps_range: Optional[Tuple[float, float]] = (0.1, 0.2)
     """each attacked step draws its eps uniformly from [low, high] (paper 8.2); none: always --eps"""
     attack_steps: int = 10
@@ -270,7 +270,8 @@ def uniform_in_ball(rng, radius):
 def perturb(agent, obs_raw, lstm_state, episode_start, radius, kinds, steps, rng, prev_features=None, kappa=1.0):
     """The attacks for a batch of envs (B, obs_dim), env i attacked by kinds[i]: obs_raw + delta, |delta_i| <= radius_i.
     fgsm: Alg. 1 l.7-8, one signed step on -V; random: uniform in the ball; pgd: `steps` signed steps of radius/steps
-    on -V from a random start, projected back on the ball; mad: the same on KL(pi(clean) || pi(attacked)). pgd and
+    on -V from a random start, projected back on the ball, the last iterate (weaker than eval.py's pgd, the best
+    iterate of attacks.py); mad: the same on KL(pi(clean) || pi(attacked)). pgd and
     mad share each step's backward (an env's gradient is its own objective's: envs are independent); adaptive: pgd
     minus kappa * max(0, detector logit given prev_features, Phi_{t-1}), keeping the lowest-V iterate the detector
     does not flag (pgd at an episode's first step). The gradient goes through the normalization and the

@@ -370,10 +370,12 @@ def main():
     missing = {v for model, rows in models.items() for v, row in zip(MODELS[model], rows) if row is None}
     lines += ["", legend(missing) + "A cell left empty in a row that ran: that attack's adversary is not trained for "
               "that victim yet; \"learned adversaries\" counts the RS, SA-RL and PA-AD adversaries a row's minima are "
-              "over (the full grid: 4 SA-RL, PA-AD and 3 RS, and the detector-aware SA-RL for a victim with a "
-              "detector; seed 1 of TRIDENT also has two 2M-step SA-RL ones)."]
-    lines += ["", "Recall of the detector at its calibrated threshold (1% of clean calibration steps flagged), per "
-              "attack:", "", "| model | seed | " + " | ".join(COLUMNS) + " |",
+              "over (the reduced grid: 4 SA-RL, PA-AD and 3 RS, and the detector-aware SA-RL for a victim with a "
+              "detector; seed 1 of TRIDENT also has two 2M-step SA-RL ones, and SB3 seed 1's PA-AD ran 2M steps). "
+              "Rows with more draws look worse for that alone: results/tables/robust_rl_even.md gives every victim "
+              "the same grid."]
+    lines += ["", "Recall of the detector at its calibrated threshold (1% of clean calibration steps flagged), of each "
+              "column's strongest adversary (a weaker one of the same kind can be flagged less often):", "", "| model | seed | " + " | ".join(COLUMNS) + " |",
               "| --- | --- | " + " | ".join("---" for _ in COLUMNS) + " |"]
     for model, rows in models.items():
         for seed, row in zip((1, 2, 3), rows):

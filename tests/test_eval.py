@@ -487,6 +487,13 @@ def test_a_checkpoint_whose_script_is_missing_gets_one_line(tmp_path, tiny_check
     assert "algo 'ghost_algo' needs no_such_script_here.py, which is not in this project" in capsys.readouterr().err
 
 
+def test_every_attack_name_has_its_spec_and_eval_takes_exactly_those():
+    assert tuple(attacks.SPECS) == attacks.ATTACKS and len(set(attacks.ATTACKS)) == len(attacks.ATTACKS)
+    assert set(attacks.ITERATIVE) < set(attacks.ATTACKS)
+    with pytest.raises(SystemExit):
+        eval_py.parse_args(["a.pt", "--attack", "pgd_last_iterate"])
+
+
 def test_the_evaluation_side_imports_in_one_direction_and_nothing_imports_the_command_line():
     """Every import between the project's modules (top-level, inside functions, and the scripts episodes.load reaches
     by name) points one way: no circle, and eval.py, the command line, is imported by nothing."""
