@@ -1,7 +1,7 @@
 """Tables and figures from sweeps: per-run rows, summaries over seeds, Welch t-tests, IQM intervals, figures.
 
-    python experiments/aggregate.py results/sweeps/table1 --out results/tables/table1 \\
-        --compare trident_ppo_lstm:sb3_baseline --figure3 fig3 --curves
+    python experiments/aggregate.py results/sweeps/paper --only trident_ppo_lstm sb3_baseline --labels main \\
+        --out results/tables/table1 --compare trident_ppo_lstm:sb3_baseline --curves
 
 Reads every complete job (job.json) of the sweep folders given. A row is one (arm, evaluation label, attack, eps);
 an arm is a script x env id x flag values (the sweep's job name without the seed). Writes <out>.json and <out>.md:
