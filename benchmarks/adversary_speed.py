@@ -26,7 +26,7 @@ import numpy as np
 
 ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 sys.path.insert(0, ROOT)
-VICTIMS = {"paper_trident_ppo_lstm_seed1_2M.pt": 24, "sb3_seed1_1M.pt": 12}  # victim -> the even grid's SA-RL K
+VICTIMS = {"trident_ppo_lstm_seed1_2M.pt": 24, "sb3_baseline_seed1_1M.pt": 12}  # victim -> the even grid's SA-RL K
 
 
 def trained_sps(command, cwd):

@@ -22,7 +22,7 @@ import tempfile
 import time
 
 ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
-CHECKPOINT = os.path.join(ROOT, "results", "checkpoints", "paper_trident_ppo_lstm_seed1_2M.pt")
+CHECKPOINT = os.path.join(ROOT, "results", "checkpoints", "trident_ppo_lstm_seed1_2M.pt")
 
 
 def timed_eval(eval_py, checkpoint, attack, episodes, flags, out):

@@ -1,6 +1,6 @@
 """How far each gradient attack lowers the critic's value on a trained agent's own states.
 
-    python experiments/attack_strength.py results/checkpoints/paper_trident_ppo_lstm_seed1_2M.pt \
+    python experiments/attack_strength.py results/checkpoints/trident_ppo_lstm_seed1_2M.pt \
         --json results/evaluations/strong_pgd/attack_strength_seed1.json
 
 The states: every 5th step of clean episodes (eval.py's seeds 1,000,000 + k, the policy mean), with the LSTM

@@ -19,11 +19,11 @@ ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 OUT = os.path.join(ROOT, "results", "robust_rl")
 TABLE = os.path.join(ROOT, "results", "tables", "robust_rl")
 MODELS = {  # model -> the victims' checkpoint names, seeds 1-3
-    "SB3 PPO (clean)": [f"sb3_seed{s}_1M" for s in (1, 2, 3)],
-    "TRIDENT (default)": [f"paper_trident_ppo_lstm_seed{s}_2M" for s in (1, 2, 3)],
-    "TRIDENT without detector (nodetect)": [f"nodetect_seed{s}_1M" for s in (1, 2, 3)],
+    "SB3 PPO (clean)": [f"sb3_baseline_seed{s}_1M" for s in (1, 2, 3)],
+    "TRIDENT (default)": [f"trident_ppo_lstm_seed{s}_2M" for s in (1, 2, 3)],
+    "TRIDENT without detector (nodetect)": [f"nodetect_ablation_seed{s}_1M" for s in (1, 2, 3)],
     "TRIDENT mixture": [f"trident_mixture_seed{s}_2M" for s in (1, 2, 3)],
-    "TRIDENT without LSTM (ff_ablation)": ["paper_ff_ablation_seed1_2M",  # the paper sweep's; 2-3: the same defaults
+    "TRIDENT without LSTM (ff_ablation)": ["ff_ablation_seed1_2M",  # the paper sweep's; 2-3: the same defaults
                                            "ff_ablation_seed2_2M", "ff_ablation_seed3_2M"],
     "TRIDENT vs a learned adversary (trident_atla at fc153b9)": [f"trident_atla_seed{s}_3M" for s in (1, 2, 3)],
 }
@@ -243,8 +243,7 @@ def even_row(name, folder=None):
             config = os.path.basename(r["adversary"]["path"])[:-3].split("__")[-1]
             steps, blind_count = r["adversary"]["global_step"], blind_count + (not col.endswith("detector-aware"))
             if r["adversary"]["kind"] != "rs":
-                checkpoint = torch.load(os.path.join(folder, "adversaries", os.path.basename(r["adversary"]["path"])),
-                                        weights_only=True)
+                checkpoint = torch.load(os.path.join(folder, "adversaries", f"{name}__{config}.pt"), weights_only=True)
                 falls = still_falling(checkpoint["curve"], rule_natural)[0]
                 falling += [config] if falls else []
         cell = {"mean": r["mean"], "se": r["std"] / np.sqrt(r["episodes"]), "adversary": config, "steps": steps,

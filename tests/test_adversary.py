@@ -267,8 +267,8 @@ def test_a_tiny_adversary_round_trips_through_eval_and_the_protocol_is_determini
     import robust_rl_table
 
     (tmp_path / "rr").mkdir()
-    os.replace(tmp_path / "protocol0.json", tmp_path / "rr" / "paper_trident_ppo_lstm_seed1_2M.json")
-    shutil.copy(tmp_path / "rr" / "paper_trident_ppo_lstm_seed1_2M.json",
+    os.replace(tmp_path / "protocol0.json", tmp_path / "rr" / "trident_ppo_lstm_seed1_2M.json")
+    shutil.copy(tmp_path / "rr" / "trident_ppo_lstm_seed1_2M.json",
                 tmp_path / "rr" / "trident_atla_raw_seed1_3M.json")
     robust_rl_table.OUT, robust_rl_table.TABLE = str(tmp_path / "rr"), str(tmp_path / "table")
     robust_rl_table.main()
@@ -440,7 +440,7 @@ def test_the_grid_gives_the_detector_aware_adversaries_only_to_victims_with_a_de
     # the reduced grid keeps the committed adversaries' names: a group's members are named as they were
     assert robust_rl.members("sa-rl", robust_rl.REDUCED["sa-rl"]) == ["sa-rl_lr3e-4", "sa-rl_lr3e-4_mean",
                                                                       "sa-rl_lr1e-3", "sa-rl_lr1e-3_mean"]
-    assert all(os.path.isfile(robust_rl.adversary_path(f"sb3_seed1_1M.pt", c))
+    assert all(os.path.isfile(robust_rl.adversary_path(f"sb3_baseline_seed1_1M.pt", c))
                for c in robust_rl.members("sa-rl", robust_rl.REDUCED["sa-rl"]))
 
 

@@ -214,7 +214,7 @@ def trained_states(n=48):
     """(obs, state, start) of n steps of a clean episode of the committed seed-1 TRIDENT checkpoint."""
     import gymnasium as gym
 
-    agent, _ = episodes.load(script("results/checkpoints/paper_trident_ppo_lstm_seed1_2M.pt"))
+    agent, _ = episodes.load(script("results/checkpoints/trident_ppo_lstm_seed1_2M.pt"))
     env = gym.make("HalfCheetah-v5")
     obs, _ = env.reset(seed=3)
     state, rows = agent.zero_state(1), []

@@ -220,7 +220,7 @@ def test_correct_reports_the_repaired_steps_and_refuses_a_detector_without_a_pre
     (row,) = json.loads(out.read_text())["checkpoints"][0]["results"]
     assert row["correct"] == "project" and 0 < row["corrected_steps"] <= 199
     assert row["repair_eps"] == 0.15  # the training eps, not the attacker's
-    ff = script("results/checkpoints/paper_ff_ablation_seed1_2M.pt")  # its detector classifies s_t, predicts nothing
+    ff = script("results/checkpoints/ff_ablation_seed1_2M.pt")  # its detector classifies s_t, predicts nothing
     code, _, err = run_eval_in_process([ff, "--correct", "predict"], capsys)
     assert code == 2 and "no detector that predicts" in err
     assert len(err.strip().splitlines()) == 1
