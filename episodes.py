@@ -16,7 +16,7 @@ separate seed range (--calibration-seed), deployable because it never sees the t
 at 1%/5% FPR with the threshold picked on the test episodes themselves (an upper bound).
 
 Each checkpoint is rebuilt by its own script's `load_agent` (dispatch on the recorded algo). The agent
-eval drives must have:
+an evaluation drives must have:
     obs_dim, act_dim, obs_var (the normalizer's running variance, (obs_dim,)), normalize(obs_raw) -> obs_norm,
     zero_state(n) -> state, step_lstm(obs_norm, state, episode_start) -> (features, state),
     get_value(features) -> (n,), action_dist(features) -> a torch Distribution whose .mean is the action,
