@@ -53,6 +53,8 @@ RELEASED = {  # the robust-RL line's released agents (../shared/reference/releas
     "WocaR-PPO": "wocar-ppo-halfcheetah",
     "WocaR-PPO (first upload)": "wocar-ppo-halfcheetah-first-release",
 }
+EVEN_MODELS = {**MODELS,  # and the rows measured under the even grid only: trident_atla by ATLA's whole recipe
+               "TRIDENT by ATLA's recipe (trident_atla, 10M steps)": [f"trident_atla_seed{s}_10M" for s in (1, 2, 3)]}
 # the convergence rule: an adversary whose victim's return still falls by more than FALL_SHARE of the natural return
 # over its last 10% of steps trains on (experiments/robust_rl.py), and is marked in the table if it still falls
 FALL_SHARE = 0.05
@@ -279,9 +281,8 @@ def cell(a):
 
 def even_main():
     """results/tables/robust_rl_even.{md,json,png}: every row under the even grid."""
-    models = {**{m: [even_row(v) for v in victims] for m, victims in MODELS.items()},
-              **{f"{m}, released (v2-trained), measured here": [even_row(f)] for m, f in RELEASED.items()}}
-    names = {**MODELS, **{f"{m}, released (v2-trained), measured here": [f] for m, f in RELEASED.items()}}
+    names = {**EVEN_MODELS, **{f"{m}, released (v2-trained), measured here": [f] for m, f in RELEASED.items()}}
+    models = {m: [even_row(v) for v in victims] for m, victims in names.items()}
     lines = ["# The robust-RL table under the even grid", "",
              "HalfCheetah-v5, eps 0.15 in each victim's running-normalized units, every step attacked, the victim's "
              "mean action, the same 50 episodes for every row (`eval.py --protocol robust-rl`). Every victim gets "

@@ -519,7 +519,7 @@ def test_the_even_table_marks_still_falling_adversaries_and_keeps_the_detector_a
     # the whole table: the row under its model, the others not run, the picture drawn from the JSON
     monkeypatch.setattr(robust_rl_table, "EVEN", str(folder))
     monkeypatch.setattr(robust_rl_table, "EVEN_TABLE", str(tmp_path / "table"))
-    monkeypatch.setitem(robust_rl_table.MODELS, "TRIDENT (default)", ["v", "absent", "absent"])
+    monkeypatch.setitem(robust_rl_table.EVEN_MODELS, "TRIDENT (default)", ["v", "absent", "absent"])
     robust_rl_table.even_main()
     markdown = (tmp_path / "table.md").read_text()
     assert "| TRIDENT (default) | 1 | 6000 ± 14 |" in markdown and "2000 ± 99 (still falling)" in markdown
