@@ -315,7 +315,8 @@ def load_adversary(path, victims=()):
         checkpoint = torch.load(path, map_location="cpu", weights_only=True)
     except Exception as e:
         plumbing.fail(f"--adversary {path}: not a readable adversary checkpoint ({type(e).__name__})")
-    if not isinstance(checkpoint, dict) or checkpoint.get("algo") != ADVERSARY_ALGO or checkpoint.get("kind") not in KINDS:
+    if not isinstance(checkpoint, dict) or checkpoint.get("algo") != ADVERSARY_ALGO or \
+            checkpoint.get("kind") not in KINDS:
         plumbing.fail(f"--adversary {path}: not an adversary checkpoint (adversary.py writes them)")
     trained_for = checkpoint.get("victim", {})
     for env_id, obs_dim, act_dim in victims:

@@ -379,7 +379,8 @@ def row_setting(agent, env_id, kind, eps, p_attack, attack_space, *, steps=10, n
     repair_radius = attack_scale(agent, repair_eps or 0.0, None, repair_space or attack_space)[0]
     return Setting(env_id=env_id, kind=kind, seed=seed, radius=radius, p_attack=p_attack, steps=steps,
                    step_scale=step_scale, restarts=restarts, noise=noise, threshold=threshold, kappa=kappa,
-                   correct=correct, repair_radius=repair_radius, max_steps=max_steps, frames=frames, adversary=adversary)
+                   correct=correct, repair_radius=repair_radius, max_steps=max_steps, frames=frames,
+                   adversary=adversary)
 
 
 def evaluate(agent, env_id, kind, episodes, eps, p_attack, attack_space, *, steps=10, noise_std=None, seed=1_000_000,

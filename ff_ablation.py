@@ -294,7 +294,8 @@ def evaluate_steps(agent, obs_norm, actions):
 
 
 def load_agent(path, checkpoint=None):
-    """Rebuild an Agent from a checkpoint (data only: weights_only=True). Returns (agent, checkpoint). checkpoint: the file's dict if it is read already."""
+    """Rebuild an Agent from a checkpoint (data only: weights_only=True). Returns (agent, checkpoint).
+    checkpoint: the file's dict, if it is read already."""
     return plumbing.load_agent(path, ALGO, Agent, checkpoint)
 
 

@@ -572,7 +572,8 @@ def save_adversary(path, adversary, args, victim_path, obs_dim, act_dim, global_
 
 
 def load_agent(path, checkpoint=None):
-    """Rebuild an Agent from a checkpoint (data only: weights_only=True). Returns (agent, checkpoint). checkpoint: the file's dict if it is read already."""
+    """Rebuild an Agent from a checkpoint (data only: weights_only=True). Returns (agent, checkpoint).
+    checkpoint: the file's dict, if it is read already."""
     return plumbing.load_agent(path, ALGO, Agent, checkpoint)
 
 

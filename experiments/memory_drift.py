@@ -157,8 +157,8 @@ def main(args):
     for mode in MODES:
         returns = []
         for block in blocks:
-            got, block_drift = run_block(agent, checkpoint["env_id"], attack, learned, radius, mode, block, args.block_size, args.episodes,
-                                         args.seed, args.max_steps)
+            got, block_drift = run_block(agent, checkpoint["env_id"], attack, learned, radius, mode, block,
+                                         args.block_size, args.episodes, args.seed, args.max_steps)
             returns += got
             drift += [block_drift] if mode == "attacked" else []
         report["runs"][mode] = dict(mean=float(np.mean(returns)), std=float(np.std(returns)), returns=returns)
@@ -166,7 +166,8 @@ def main(args):
     report["drift"] = summarize(drift)
     d = report["drift"]
     print(f"memory drift |h - h_clean| {d['h']:.3f} vs one step's {d['h_one']:.3f} ({d['h_ratio']:.1f}x); "
-          f"c {d['c_ratio']:.1f}x; action {d['a']:.3f} vs {d['a_one']:.3f} ({d['a_ratio']:.1f}x); |h| {d['h_scale']:.2f}")
+          f"c {d['c_ratio']:.1f}x; action {d['a']:.3f} vs {d['a_one']:.3f} ({d['a_ratio']:.1f}x); "
+          f"|h| {d['h_scale']:.2f}")
     if args.json:
         with open(args.json, "w") as f:
             json.dump(report, f, indent=1)

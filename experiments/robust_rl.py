@@ -2,7 +2,8 @@
 victim under eval.py --protocol robust-rl with all of its adversaries, the paper's own setting beside it, and the
 table.
 
-    python experiments/robust_rl.py train results/checkpoints/sb3_baseline_seed1_1M.pt ... [--grid even] [--jobs 2] [--groups G]
+    python experiments/robust_rl.py train results/checkpoints/sb3_baseline_seed1_1M.pt ... [--grid even] [--jobs 2] \
+        [--groups G]
     python experiments/robust_rl.py eval results/checkpoints/sb3_baseline_seed1_1M.pt ... [--grid even]
     python experiments/robust_rl.py table
 

@@ -375,7 +375,8 @@ def main():
               "Rows with more draws look worse for that alone: results/tables/robust_rl_even.md gives every victim "
               "the same grid."]
     lines += ["", "Recall of the detector at its calibrated threshold (1% of clean calibration steps flagged), of each "
-              "column's strongest adversary (a weaker one of the same kind can be flagged less often):", "", "| model | seed | " + " | ".join(COLUMNS) + " |",
+              "column's strongest adversary (a weaker one of the same kind can be flagged less often):", "",
+              "| model | seed | " + " | ".join(COLUMNS) + " |",
               "| --- | --- | " + " | ".join("---" for _ in COLUMNS) + " |"]
     for model, rows in models.items():
         for seed, row in zip((1, 2, 3), rows):

@@ -2,7 +2,7 @@
 
     python experiments/tune_defaults.py --round 1            # train + score each variant (sweep 'tuning')
     python experiments/tune_defaults.py --round 1 --report   # results/sweeps/tuning/rounds/round1.json and its plot
-    python experiments/tune_defaults.py --round 0 --report   # all rounds: results/sweeps/tuning/rounds/trials.{json,png}
+    python experiments/tune_defaults.py --round 0 --report   # all rounds: results/sweeps/tuning/rounds/trials.*
 
 A small explicit grid, one knob changed at a time from the defaults, on training seeds the reported tables do not
 use, each trial scored by eval.py on held-out episode seeds (3,000,000 + k; the reported tables use 1,000,000 + k):
