@@ -245,7 +245,10 @@ def even_row(name, folder=None):
             config = os.path.basename(r["adversary"]["path"])[:-3].split("__")[-1]
             steps, blind_count = r["adversary"]["global_step"], blind_count + (not col.endswith("detector-aware"))
             if r["adversary"]["kind"] != "rs":
-                checkpoint = torch.load(os.path.join(folder, "adversaries", f"{name}__{config}.pt"), weights_only=True)
+                adversary = os.path.join(folder, "adversaries", f"{name}__{config}.pt")
+                if not os.path.isfile(adversary):
+                    raise SystemExit(f"robust_rl_table.py: error: {path} names {config}, but {adversary} is missing")
+                checkpoint = torch.load(adversary, weights_only=True)
                 falls = still_falling(checkpoint["curve"], rule_natural)[0]
                 falling += [config] if falls else []
         cell = {"mean": r["mean"], "se": r["std"] / np.sqrt(r["episodes"]), "adversary": config, "steps": steps,
