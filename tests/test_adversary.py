@@ -525,6 +525,9 @@ def test_the_even_table_marks_still_falling_adversaries_and_keeps_the_detector_a
     assert "| TRIDENT (default) | 1 | 6000 ± 14 |" in markdown and "2000 ± 99 (still falling)" in markdown
     assert "| TRIDENT (default) | 2 | not run |" in markdown and "**2000** (sa-rl_lr1e-3)" in markdown
     assert (tmp_path / "table.png").stat().st_size > 10000
+    os.remove(folder / "adversaries" / "v__pa-ad_lr3e-4.pt")  # an evaluated adversary gone: one line, not a traceback
+    with pytest.raises(SystemExit, match="names pa-ad_lr3e-4, but .* is missing"):
+        robust_rl_table.even_row("v", str(folder))
 
 
 def test_the_even_grid_trains_a_still_falling_group_on_from_where_it_stopped(tiny_checkpoints, tmp_path, monkeypatch,
