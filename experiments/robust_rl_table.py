@@ -90,6 +90,11 @@ def legend(victims):
     return "".join(f"not run ({r}): {text}. " for r, text in NOT_RUN.items() if r in reasons)
 
 
+def recall(row):
+    """An eval row's detector recall at the calibrated threshold, or None (no detector, or no calibration)."""
+    return ((row["detection"] or {}).get("calibrated") or {}).get("recall")
+
+
 def model_row(name):
     path = os.path.join(OUT, f"{name}.json")
     if not os.path.isfile(path):
@@ -105,7 +110,6 @@ def model_row(name):
         col = column(r)
         if col != "none" and (col not in cells or r["mean"] < cells[col]["mean"]):
             cells[col] = r
-    recall = lambda r: ((r["detection"] or {}).get("calibrated") or {}).get("recall")  # noqa: E731
     learned = sum(r["attack"] == "adversary" for r in entry["results"])
     attacks = {col: {"mean": r["mean"], "std": r["std"], "recall": recall(r),
                      "adversary": r["adversary"] and os.path.basename(r["adversary"]["path"]),
@@ -235,7 +239,6 @@ def even_row(name, folder=None):
     natural_file = os.path.join(folder, "natural", f"{name}.json")  # the 10 episodes the convergence rule used
     rule_natural = (json.load(open(natural_file))["checkpoints"][0]["results"][0]["mean"]
                     if os.path.isfile(natural_file) else natural["mean"])
-    recall = lambda r: ((r["detection"] or {}).get("calibrated") or {}).get("recall")  # noqa: E731
     cells, falling, blind_count = {}, [], 0
     for r in entry["results"]:
         col, config, steps, falls = column(r), None, None, False
@@ -439,10 +442,10 @@ def main():
         cells = [f"{fmt(attacks[gradient]['mean'])} ({gradient})" if gradient else ""]
         cells += [fmt(attacks[c]["mean"]) if c in attacks else "" for c in COLUMNS if c not in GRADIENT]
         recalls = [a["recall"] for a in attacks.values() if a["recall"] is not None]
-        recall = f"{fmt(min(recalls), True)}-{fmt(max(recalls), True)}" if recalls else "n/a"
+        recall_range = f"{fmt(min(recalls), True)}-{fmt(max(recalls), True)}" if recalls else "n/a"
         lines.append(f"| {changed} | {shown} | {fmt(row['natural'])} ({fmt(row['natural_lowest_episode'])}) | "
                      + " | ".join(cells)
-                     + f" | **{fmt(row['worst_case'])}** ({row['worst_attack']}) | {recall} |")
+                     + f" | **{fmt(row['worst_case'])}** ({row['worst_attack']}) | {recall_range} |")
     missing = {victim for (_, victim, _), s in zip(STUDY, study) if s["row"] is None}
     if missing:
         lines += ["", legend(missing).rstrip()]
