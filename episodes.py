@@ -32,10 +32,12 @@ import time
 from dataclasses import dataclass
 from typing import Optional
 
+import gymnasium as gym
 import numpy as np
 import torch
 
 import plumbing
+import released
 from attacks import ITERATIVE, attack_observation, attack_scale
 
 # algo recorded in a checkpoint -> the script that defines its Agent and load_agent (imported by name, on demand)
@@ -60,12 +62,8 @@ def load(path):
     except Exception as e:
         if "Unsupported global" not in str(e):
             fail(f"{path}: not a readable torch checkpoint ({type(e).__name__}: {first_line(e)})")
-        import released  # a pickle that names foreign classes: a released agent, read with inert stand-ins, or refused
-
-        checkpoint = released.read(path, data)
+        checkpoint = released.read(path, data)  # a pickle naming foreign classes: inert stand-ins, or refused
     if isinstance(checkpoint, dict) and "algo" not in checkpoint and "policy_model" in checkpoint:  # a released agent
-        import released
-
         checkpoint = {"algo": released.ALGO, "env_id": released.ENV_ID, "args": {}, "released": checkpoint}
     if not isinstance(checkpoint, dict) or "algo" not in checkpoint:
         fail(f"{path}: not a checkpoint of this project (no 'algo' recorded)")
@@ -85,8 +83,6 @@ def load(path):
         fail(f"{path}: cannot rebuild the {algo} agent ({type(e).__name__}: {first_line(e)})")
     if not all(torch.isfinite(t).all() for t in agent.state_dict().values() if t.is_floating_point()):
         fail(f"{path}: the checkpoint holds non-finite (nan or inf) weights or statistics")
-    import gymnasium as gym
-
     try:
         env = gym.make(checkpoint["env_id"])
     except Exception as e:
@@ -199,8 +195,6 @@ def run_block(agent, setting, block, block_size, indices):
     indices, else padding. The agent runs on all block_size lanes at every step (a lane whose episode has ended,
     or a padding lane, repeats its last observation and is never scored), so every matmul has the block's shape
     and a lane's numbers depend on nothing but its episode. Returns {episode index: its record}."""
-    import gymnasium as gym
-
     s = setting
     torch.set_num_threads(1)  # a block is computed alike in every worker and in the main process
     episodes = [block * block_size + lane for lane in range(block_size)]

@@ -31,7 +31,10 @@ import torch
 from robust_rl_table import still_falling  # the table marks what the rule leaves still falling
 
 ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
-sys.path.insert(0, ROOT)  # eval.py and adversary.py, imported where a victim is loaded or a group is named
+sys.path.insert(0, ROOT)  # the project's modules, imported below
+import adversary  # noqa: E402  (after the path above)
+import episodes  # noqa: E402
+import plumbing  # noqa: E402
 FOLDERS = {"reduced": os.path.join(ROOT, "results", "robust_rl"), "even": os.path.join(ROOT, "results", "robust_rl",
                                                                                          "even")}
 OUT = FOLDERS["reduced"]
@@ -68,8 +71,6 @@ def victim_name(path):
 def victim_kind(path):
     """(recurrent or feed-forward, whether it has a detection head): what the grid's learning rates and its
     detector-aware configurations depend on."""
-    import episodes
-
     agent = episodes.load(path)[0]
     recurrent = any(isinstance(module, torch.nn.LSTM) for module in agent.modules())
     return "recurrent" if recurrent else "feed-forward", hasattr(agent, "detect")
@@ -101,9 +102,6 @@ def grid(name, victim):
 def members(group, flags):
     """The configuration names of a group's adversaries, in adversary.py's order: the group's name when it has one,
     else <group>_<label> (sampling, the published mode, left out of the name: sa-rl_lr3e-4_mean, sa-rl_lr1e-3)."""
-    import adversary
-    import plumbing
-
     configurations = adversary.configurations(plumbing.parse_args(adversary.Args, ["--victim", "v.pt", *flags]))
     if len(configurations) == 1:
         return [group]
@@ -210,8 +208,6 @@ def to_train_on(victim, folder, configs, checkpoints):
 
 def group_labels(run):
     """(label, flags) of each member of a finished run, from its run state."""
-    import adversary
-
     args = torch.load(os.path.join(run, adversary.RUN_STATE), weights_only=True)["args"]
     return adversary.configurations(adversary.Args(**args))
 
