@@ -2,6 +2,11 @@
 of the clean episodes, per iteration (the last 10 episodes of each kind), from the adversary.pt a run writes.
 
     python experiments/atla_curve.py runs/<run>/adversary.pt --png docs/trident_atla_curve.png
+    python experiments/atla_curve.py A.pt B.pt --labels "defaults" "--sa-kappa 0" --png docs/study.png
+
+One file: both curves against the run's env steps (both phases). Several (the study's arms, whose phases differ):
+each run's clean-episode curve, smoothed over 25 iterations, against the agent's own steps (its phases' share of
+the env steps), with its adversary's curve dashed where it has one.
 """
 import argparse
 import os
@@ -10,31 +15,63 @@ import sys
 import numpy as np
 import torch
 
-if __name__ == "__main__":
-    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    parser.add_argument("adversary", help="the adversary.pt beside a trident_atla run's trident.pt")
-    parser.add_argument("--png", required=True)
-    args = parser.parse_args()
+
+def read(path):
+    """(env steps, return under the adversary, clean return, the run's args) of a trident_atla adversary.pt."""
     try:
-        checkpoint = torch.load(args.adversary, map_location="cpu", weights_only=True)
+        checkpoint = torch.load(path, map_location="cpu", weights_only=True)
         curve = checkpoint["curve"]
         steps, attacked, clean = (np.asarray(curve[k], dtype=float) for k in
                                   ("step", "return_under_adversary", "clean_return"))
+        return steps, attacked, clean, checkpoint["args"]
     except Exception as e:
-        sys.exit(f"atla_curve.py: error: {args.adversary}: not a trident_atla adversary.pt ({type(e).__name__})")
+        sys.exit(f"atla_curve.py: error: {path}: not a trident_atla adversary.pt ({type(e).__name__})")
+
+
+def smooth(x, window=25):
+    """The mean of the last `window` finite values at each point (nan until there is one)."""
+    out = np.full_like(x, np.nan)
+    for i in range(len(x)):
+        recent = x[max(0, i - window + 1) : i + 1]
+        if np.isfinite(recent).any():
+            out[i] = np.nanmean(recent)
+    return out
+
+
+if __name__ == "__main__":
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("adversary", nargs="+", help="the adversary.pt beside a trident_atla run's trident.pt")
+    parser.add_argument("--labels", nargs="+", help="one per file, for the legend (default: the file names)")
+    parser.add_argument("--png", required=True)
+    args = parser.parse_args()
+    if args.labels and len(args.labels) != len(args.adversary):
+        sys.exit(f"atla_curve.py: error: --labels: {len(args.labels)} labels for {len(args.adversary)} files")
+    runs = [read(path) for path in args.adversary]
     import matplotlib
 
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
     fig, ax = plt.subplots(figsize=(7, 3.5))
-    ax.plot(steps / 1e6, clean, label="clean episodes", color="tab:green")
-    ax.plot(steps / 1e6, attacked, label="under the co-trained adversary (every step)", color="tab:red")
-    ax.set_xlabel("env steps (millions, both phases)")
-    ax.set_ylabel("episode return (last 10)")
-    ax.set_title(f"trident_atla.py, seed {checkpoint['args'].get('seed')}: {checkpoint['global_step']:,} steps",
-                 fontsize=10)
-    ax.legend(fontsize=8)
+    if len(runs) == 1:
+        steps, attacked, clean, run_args = runs[0]
+        ax.plot(steps / 1e6, clean, label="clean episodes", color="tab:green")
+        ax.plot(steps / 1e6, attacked, label="under the co-trained adversary (every step)", color="tab:red")
+        ax.set_xlabel("env steps (millions, both phases)")
+        ax.set_title(f"trident_atla.py, seed {run_args.get('seed')}: {int(steps[-1]):,} steps", fontsize=10)
+    else:
+        for k, ((steps, attacked, clean, run_args), path) in enumerate(zip(runs, args.adversary)):
+            label = args.labels[k] if args.labels else os.path.basename(os.path.dirname(os.path.abspath(path)))
+            agent, adversary = run_args["agent_iterations"], run_args["adversary_iterations"]
+            agent_steps = steps * agent / (agent + adversary) / 1e6
+            line, = ax.plot(agent_steps, smooth(clean), label=f"{label}: clean episodes")
+            if np.isfinite(attacked).any():
+                ax.plot(agent_steps, smooth(attacked), ls="--", color=line.get_color(),
+                        label=f"{label}: under its adversary")
+        ax.set_xlabel("the agent's steps (millions; the adversary's phases left out)")
+        ax.set_title("trident_atla.py, the study's arms (last 10 episodes, mean of 25 iterations)", fontsize=10)
+    ax.set_ylabel("episode return")
+    ax.legend(fontsize=7)
     ax.grid(alpha=0.3)
     fig.tight_layout()
     os.makedirs(os.path.dirname(os.path.abspath(args.png)), exist_ok=True)

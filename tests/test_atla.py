@@ -200,6 +200,14 @@ def test_the_training_curve_plots_from_the_co_trained_adversary(tiny_checkpoints
     monkeypatch.setattr(sys, "argv", ["atla_curve.py", adversary, "--png", str(out)])
     runpy.run_path(script(os.path.join("experiments", "atla_curve.py")), run_name="__main__")
     assert out.stat().st_size > 5000
+    both = tmp_path / "arms.png"  # the study's arms side by side, on the agent's own steps
+    monkeypatch.setattr(sys, "argv", ["atla_curve.py", adversary, adversary, "--labels", "a", "b", "--png", str(both)])
+    runpy.run_path(script(os.path.join("experiments", "atla_curve.py")), run_name="__main__")
+    assert both.stat().st_size > 5000
+    monkeypatch.setattr(sys, "argv", ["atla_curve.py", adversary, adversary, "--labels", "a", "--png", str(both)])
+    with pytest.raises(SystemExit) as e:
+        runpy.run_path(script(os.path.join("experiments", "atla_curve.py")), run_name="__main__")
+    assert "1 labels for 2 files" in str(e.value)
     monkeypatch.setattr(sys, "argv", ["atla_curve.py", tiny_checkpoints["trident_atla"], "--png", str(out)])
     with pytest.raises(SystemExit) as e:  # the agent's checkpoint is not the adversary's
         runpy.run_path(script(os.path.join("experiments", "atla_curve.py")), run_name="__main__")
