@@ -150,7 +150,11 @@ class Args:
     """iterations of each adversary phase (the adversary learns on every env, the agent is fixed); their env steps
     count in --total-timesteps"""
     eps_warmup: float = 0.75
-    """the share of the iterations over which every attack's eps grows linearly from 0 to its value (0: none)"""
+    """the share of the iterations over which the SA regularizer's eps grows linearly from 0 to --eps (0: none; ATLA's
+    ramp is the regularizer's alone: its adversary attacks at full eps from the first iteration)"""
+    attack_warmup: bool = False
+    """if toggled, the learned adversary's and the mixture's eps follow the same ramp (this script's earlier default:
+    the adversary then hurt little while eps was small, docs/robustness.md)"""
     adv_hidden: int = 64
     """width of the adversary's two tanh layers (policy and value), as SB3's MlpPolicy and adversary.py"""
     adv_log_std_init: float = 0.0
@@ -175,6 +179,9 @@ class Args:
     """weight of the SA regularizer (0: off)"""
     sa_steps: int = 2
     """SGLD steps of the regularizer's inner maximization, each eps/sa_steps, in normalized units"""
+    sa_detach_std: bool = False
+    """if toggled, the regularizer's sigma takes no gradient (off: SA-PPO's and ATLA's; on, sigma fell unchecked and
+    the return collapsed: docs/robustness.md)"""
 
     # to be filled in runtime
     batch_size: int = 0
@@ -405,7 +412,7 @@ def rollout_step(agent, obs_raw, lstm_state, episode_start, attack_mask, attack_
     """Alg. 1 l.5-10 for every env at once, under the mixture and the learned adversary. attack_mask (B,) bool;
     attack_kind (B,) indices into args.attacks; attack_eps (B,), the mixture's; noise_mask (B,) bool: sensor noise
     on the steps not attacked; learned_mask (B,) bool: the envs the learned adversary attacks instead, by
-    learned_direction (B, obs_dim), its hardtanh(a), at learned_eps (a float: --eps, as warmed up);
+    learned_direction (B, obs_dim), its hardtanh(a), at learned_eps (a float: --eps, ramped only with --attack-warmup);
     prev_features (B, d_h): Phi_{t-1}, for the adaptive attack's detector. Returns what the rollout stores, in this
     order: seen_norm (B, obs_dim), the normalized observation the agent saw; clean_norm, the normalized clean one
     (the predictor's target); Phi_t (B, d_h); the new LSTM state; a_t (B, act_dim); y_t (B,), attacked or not."""
@@ -513,11 +520,14 @@ def sgld_delta(agent, obs_norm, starts, init_state, clean_mean, eps, steps, unro
     return delta.detach()
 
 
-def sa_regularizer(agent, obs_norm, starts, init_state, clean_mean, eps, steps, unroll=Agent.unroll):
-    """The SA regularizer: sum_i ((mu(s + delta) - mu(s)) / sigma)^2 at sgld_delta's delta, its mean over (T, B)."""
+def sa_regularizer(agent, obs_norm, starts, init_state, clean_mean, eps, steps, unroll=Agent.unroll, detach_std=False):
+    """The SA regularizer: sum_i ((mu(s + delta) - mu(s)) / sigma)^2 at sgld_delta's delta, its mean over (T, B).
+    sigma takes the gradient (SA-PPO's robust_ppo_detach_stdev false, as ATLA's config): the term then also pushes
+    sigma up, which keeps it from shrinking the 1/sigma^2 weight without bound; detach_std: it does not."""
     delta = sgld_delta(agent, obs_norm, starts, init_state, clean_mean, eps, steps, unroll)
     mean = agent.action_dist(unroll(agent, obs_norm + delta, starts, init_state)).mean
-    return (((mean - clean_mean) / agent.actor_logstd.exp().detach()) ** 2).sum(-1).mean()
+    sigma = agent.actor_logstd.exp().detach() if detach_std else agent.actor_logstd.exp()
+    return (((mean - clean_mean) / sigma) ** 2).sum(-1).mean()
 
 
 def adversary_gae(agent_rewards, bootstrap, values, starts, next_value, next_start, args):
@@ -679,6 +689,7 @@ if __name__ == "__main__":
         # ATLA: agent_iterations with the adversary fixed, then adversary_iterations with the agent fixed
         adversary_phase = (iteration - 1) % (args.agent_iterations + args.adversary_iterations) >= args.agent_iterations
         eps_scale = min(1.0, (iteration - 1) / (args.eps_warmup * args.num_iterations)) if args.eps_warmup else 1.0
+        attack_scale = eps_scale if args.attack_warmup else 1.0  # the regularizer's ramp, or full eps at once (ATLA)
 
         # ---- Rollout with FGSM attacks (Alg. 1 l.4-15) ----
         for step in range(args.num_steps):
@@ -693,7 +704,7 @@ if __name__ == "__main__":
                 torch.from_numpy(attack_rng.uniform(*args.eps_range, size=args.num_envs)).float()
             noise_mask = torch.from_numpy(attack_rng.random(args.num_envs) < args.noise_prob) if args.noise_prob > 0 \
                 else torch.zeros(args.num_envs, dtype=torch.bool)
-            attack_eps, noise_mask = attack_eps.to(device) * eps_scale, noise_mask.to(device)
+            attack_eps, noise_mask = attack_eps.to(device) * attack_scale, noise_mask.to(device)
             new_episode = next_start.bool()  # each new episode: clean, the learned adversary's, or the mixture's
             if args.clean_share > 0:
                 drawn = torch.from_numpy(attack_rng.random(args.num_envs) < args.clean_share).to(device)
@@ -719,7 +730,7 @@ if __name__ == "__main__":
                                                  attack_eps, noise_mask, args, attack_rng,
                                                  rollout_features[step - 1] if step else first_prev_features,
                                                  learned_mask, adv_actions[step].clamp(-1.0, 1.0),
-                                                 args.eps * eps_scale)
+                                                 args.eps * attack_scale)
             starts[step] = next_start
 
             # TRY NOT TO MODIFY: execute the game and log data (l.11)
@@ -830,7 +841,7 @@ if __name__ == "__main__":
                 # SA-PPO: the policy's mean kept smooth over the eps ball (normalized units), along the sequences
                 sa_loss = sa_regularizer(agent, b_seen_norm[:, mb], b_starts[:, mb], mb_init,
                                          agent.actor_mean(features).detach(), args.eps * eps_scale, args.sa_steps,
-                                         unroll_fn) \
+                                         unroll_fn, args.sa_detach_std) \
                     if args.sa_kappa > 0 and eps_scale > 0 else torch.zeros(())
 
                 # l.26
@@ -864,7 +875,8 @@ if __name__ == "__main__":
 
         # TRY NOT TO MODIFY: record rewards for plotting purposes
         scalars = {"charts/learning_rate": optimizer.param_groups[0]["lr"], "charts/SPS": sps,
-                   "charts/eps_scale": eps_scale,
+                   "charts/action_log_std": agent.actor_logstd.mean().item(),
+                   "charts/eps_scale": eps_scale, "charts/attack_eps_scale": attack_scale,
                    "detection/accuracy": det_accuracy, "detection/precision": tp / max(tp + fp, 1),
                    "detection/recall": tp / max(tp + fn, 1), "detection/false_positive_rate": fp / max(fp + tn, 1)}
         if adversary_phase:  # the agent did not learn; its detector's recall is against the learned adversary alone
@@ -891,7 +903,7 @@ if __name__ == "__main__":
             adversary_curve[key].append(float(value))
         print(f"iter {iteration}/{args.num_iterations} {'adversary' if adversary_phase else 'agent'} step "
               f"{global_step} return {recent_return:.1f} clean {clean_return:.1f} under the adversary "
-              f"{adversary_return:.1f} eps_scale {eps_scale:.3f} "
+              f"{adversary_return:.1f} eps_scale {eps_scale:.3f} attack_scale {attack_scale:.3f} log_std {agent.actor_logstd.mean().item():.2f} "
               f"det_acc {det_accuracy:.3f} SPS {sps}", flush=True)
 
         if args.save_model and (iteration == args.num_iterations or  # the last, and every --checkpoint-every

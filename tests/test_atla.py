@@ -149,6 +149,24 @@ def test_sgld_stays_in_the_eps_ball_and_finds_a_larger_gap_than_random_deltas():
     assert value.item() > max(random_gaps) and agent.lstm.weight_ih_l0.grad.abs().sum() > 0
 
 
+def test_the_sa_regularizer_pushes_sigma_up_unless_its_sigma_is_detached():
+    torch.manual_seed(0)
+    agent = atla.Agent(OBS_DIM, ACT_DIM, hidden=32)
+    with torch.no_grad():
+        agent.actor_mean[2].weight.mul_(100.0)  # a policy whose mean moves within the ball
+    obs, starts, init = torch.randn(16, 4, OBS_DIM), torch.zeros(16, 4), agent.zero_state(4)
+    with torch.no_grad():
+        clean_mean = agent.action_dist(agent.unroll(obs, starts, init)).mean
+    torch.manual_seed(1)
+    atla.sa_regularizer(agent, obs, starts, init, clean_mean, 0.15, 2).backward()
+    # gradient descent on the term raises every log-std: a wider sigma makes the same mean gap cheaper
+    assert (agent.actor_logstd.grad < 0).all()
+    agent.zero_grad()
+    torch.manual_seed(1)
+    atla.sa_regularizer(agent, obs, starts, init, clean_mean, 0.15, 2, detach_std=True).backward()
+    assert agent.actor_logstd.grad is None or (agent.actor_logstd.grad == 0).all()
+
+
 def test_the_co_trained_adversary_is_scored_by_eval(tiny_checkpoints, tmp_path, capsys):
     from conftest import run_eval_in_process
 
@@ -171,13 +189,21 @@ def test_the_co_trained_adversary_is_scored_by_eval(tiny_checkpoints, tmp_path, 
 
 
 def test_resume_goes_on_with_the_eps_ramp_where_it_stopped(tmp_path):
-    """The ramp scales every attack's eps and the regularizer's ball; a resumed run takes it up at its iteration."""
+    """The ramp scales the regularizer's ball (and with --attack-warmup every attack's eps: without it they attack at
+    full eps from the start, as ATLA's); a resumed run takes it up at its iteration."""
     flags = [*TINY_FLAGS["trident_atla"], "--eps-warmup", "1.0", "--checkpoint-every", "1"]
     result = run(flags, tmp_path)
     assert result.returncode == 0, result.stderr
-    scales = [float(line.split("eps_scale ")[1].split()[0]) for line in result.stdout.splitlines()
-              if line.startswith("iter ")]
-    assert scales == [0.0, 0.25, 0.5, 0.75]
+
+    def read(stdout, key):
+        return [float(line.split(f"{key} ")[1].split()[0]) for line in stdout.splitlines() if line.startswith("iter ")]
+
+    scales = read(result.stdout, "eps_scale")
+    assert scales == [0.0, 0.25, 0.5, 0.75] and read(result.stdout, "attack_scale") == [1.0] * 4
+    (tmp_path / "ramped").mkdir()
+    ramped = run([*flags, "--attack-warmup"], tmp_path / "ramped")
+    assert ramped.returncode == 0, ramped.stderr
+    assert read(ramped.stdout, "attack_scale") == scales
     (path,) = glob.glob(str(tmp_path / "runs" / "*" / "trident.pt"))
     done = torch.load(path, weights_only=True)
     assert done["iteration"] == 4 and done["resume"]["adversary_curve"]["step"] == [128, 256, 384, 512]
