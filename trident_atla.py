@@ -180,8 +180,8 @@ class Args:
     sa_steps: int = 2
     """SGLD steps of the regularizer's inner maximization, each eps/sa_steps, in normalized units"""
     sa_detach_std: bool = False
-    """if toggled, the regularizer's sigma takes no gradient (off: SA-PPO's and ATLA's; on, sigma fell unchecked and
-    the return collapsed: docs/robustness.md)"""
+    """if toggled, the regularizer's sigma takes no gradient (this script's earlier default; off: SA-PPO's and
+    ATLA's, the term then also holds sigma up)"""
 
     # to be filled in runtime
     batch_size: int = 0
