@@ -903,8 +903,8 @@ if __name__ == "__main__":
             adversary_curve[key].append(float(value))
         print(f"iter {iteration}/{args.num_iterations} {'adversary' if adversary_phase else 'agent'} step "
               f"{global_step} return {recent_return:.1f} clean {clean_return:.1f} under the adversary "
-              f"{adversary_return:.1f} eps_scale {eps_scale:.3f} attack_scale {attack_scale:.3f} log_std {agent.actor_logstd.mean().item():.2f} "
-              f"det_acc {det_accuracy:.3f} SPS {sps}", flush=True)
+              f"{adversary_return:.1f} eps_scale {eps_scale:.3f} attack_scale {attack_scale:.3f} "
+              f"log_std {agent.actor_logstd.mean().item():.2f} det_acc {det_accuracy:.3f} SPS {sps}", flush=True)
 
         if args.save_model and (iteration == args.num_iterations or  # the last, and every --checkpoint-every
                                 args.checkpoint_every and iteration % args.checkpoint_every == 0):
