@@ -12,7 +12,7 @@ import json
 import math
 import os
 import sys
-from dataclasses import asdict, dataclass, field
+from dataclasses import asdict, dataclass, field, replace
 from typing import List, Literal, Optional
 
 import torch
@@ -206,10 +206,8 @@ def check_adversary_setting(args, path, checkpoint):
 
 def main(args):
     if args.protocol == "robust-rl":
-        import dataclasses
-
         attack = ROBUST_RL["attack"] + (["adversary"] if args.adversary else [])
-        args = dataclasses.replace(args, **{**ROBUST_RL, "attack": attack})
+        args = replace(args, **{**ROBUST_RL, "attack": attack})
         print(f"protocol robust-rl: eps 0.15 normalized, every step, {args.episodes} episodes, deterministic; "
               f"attacks {' '.join(attack)}", flush=True)
     check(args)
