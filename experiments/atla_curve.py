@@ -5,7 +5,7 @@ of the clean episodes, per iteration (the last 10 episodes of each kind), from t
     python experiments/atla_curve.py A.pt B.pt --labels "defaults" "--sa-kappa 0" --png docs/study.png
 
 One file: both curves against the run's env steps (both phases). Several (the study's arms, whose phases differ):
-each run's clean-episode curve, smoothed over 25 iterations, against the agent's own steps (its phases' share of
+each run's clean-episode curve, smoothed over 50 iterations, against the agent's own steps (its phases' share of
 the env steps), with its adversary's curve dashed where it has one.
 """
 import argparse
@@ -28,7 +28,7 @@ def read(path):
         sys.exit(f"atla_curve.py: error: {path}: not a trident_atla adversary.pt ({type(e).__name__})")
 
 
-def smooth(x, window=25):
+def smooth(x, window=50):
     """The mean of the last `window` finite values at each point (nan until there is one)."""
     out = np.full_like(x, np.nan)
     for i in range(len(x)):
@@ -52,7 +52,7 @@ if __name__ == "__main__":
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
-    fig, ax = plt.subplots(figsize=(7, 3.5))
+    fig, ax = plt.subplots(figsize=(7, 3.5) if len(runs) == 1 else (8, 4.8))
     if len(runs) == 1:
         steps, attacked, clean, run_args = runs[0]
         ax.plot(steps / 1e6, clean, label="clean episodes", color="tab:green")
@@ -69,9 +69,12 @@ if __name__ == "__main__":
                 ax.plot(agent_steps, smooth(attacked), ls="--", color=line.get_color(),
                         label=f"{label}: under its adversary")
         ax.set_xlabel("the agent's steps (millions; the adversary's phases left out)")
-        ax.set_title("trident_atla.py, the study's arms (last 10 episodes, mean of 25 iterations)", fontsize=10)
+        ax.set_title("trident_atla.py, the study's arms (last 10 episodes, mean of 50 iterations)", fontsize=10)
     ax.set_ylabel("episode return")
-    ax.legend(fontsize=7)
+    if len(runs) == 1:
+        ax.legend(fontsize=8)
+    else:  # below the axes: the curves fill them
+        ax.legend(fontsize=7, ncol=2, loc="upper center", bbox_to_anchor=(0.5, -0.16))
     ax.grid(alpha=0.3)
     fig.tight_layout()
     os.makedirs(os.path.dirname(os.path.abspath(args.png)), exist_ok=True)
