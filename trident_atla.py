@@ -153,8 +153,8 @@ class Args:
     """the share of the iterations over which the SA regularizer's eps grows linearly from 0 to --eps (0: none; ATLA's
     ramp is the regularizer's alone: its adversary attacks at full eps from the first iteration)"""
     attack_warmup: bool = False
-    """if toggled, the learned adversary's and the mixture's eps follow the same ramp (this script's earlier default:
-    the adversary then hurt little while eps was small, docs/robustness.md)"""
+    """if toggled, the learned adversary's and the mixture's eps follow the same ramp (this script's earlier default;
+    docs/robustness.md compares the two)"""
     adv_hidden: int = 64
     """width of the adversary's two tanh layers (policy and value), as SB3's MlpPolicy and adversary.py"""
     adv_log_std_init: float = 0.0
