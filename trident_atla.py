@@ -874,8 +874,9 @@ if __name__ == "__main__":
         recent_return = np.mean(episodic_returns[-10:]) if episodic_returns else float("nan")
 
         # TRY NOT TO MODIFY: record rewards for plotting purposes
+        log_std = agent.actor_logstd.mean().item()
         scalars = {"charts/learning_rate": optimizer.param_groups[0]["lr"], "charts/SPS": sps,
-                   "charts/action_log_std": agent.actor_logstd.mean().item(),
+                   "charts/action_log_std": log_std,
                    "charts/eps_scale": eps_scale, "charts/attack_eps_scale": attack_scale,
                    "detection/accuracy": det_accuracy, "detection/precision": tp / max(tp + fp, 1),
                    "detection/recall": tp / max(tp + fn, 1), "detection/false_positive_rate": fp / max(fp + tn, 1)}
@@ -904,7 +905,7 @@ if __name__ == "__main__":
         print(f"iter {iteration}/{args.num_iterations} {'adversary' if adversary_phase else 'agent'} step "
               f"{global_step} return {recent_return:.1f} clean {clean_return:.1f} under the adversary "
               f"{adversary_return:.1f} eps_scale {eps_scale:.3f} attack_scale {attack_scale:.3f} "
-              f"log_std {agent.actor_logstd.mean().item():.2f} det_acc {det_accuracy:.3f} SPS {sps}", flush=True)
+              f"log_std {log_std:.2f} det_acc {det_accuracy:.3f} SPS {sps}", flush=True)
 
         if args.save_model and (iteration == args.num_iterations or  # the last, and every --checkpoint-every
                                 args.checkpoint_every and iteration % args.checkpoint_every == 0):

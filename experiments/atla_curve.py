@@ -59,6 +59,7 @@ if __name__ == "__main__":
         ax.plot(steps / 1e6, attacked, label="under the co-trained adversary (every step)", color="tab:red")
         ax.set_xlabel("env steps (millions, both phases)")
         ax.set_title(f"trident_atla.py, seed {run_args.get('seed')}: {int(steps[-1]):,} steps", fontsize=10)
+        ax.legend(fontsize=8)
     else:
         for k, ((steps, attacked, clean, run_args), path) in enumerate(zip(runs, args.adversary)):
             label = args.labels[k] if args.labels else os.path.basename(os.path.dirname(os.path.abspath(path)))
@@ -70,11 +71,8 @@ if __name__ == "__main__":
                         label=f"{label}: under its adversary")
         ax.set_xlabel("the agent's steps (millions; the adversary's phases left out)")
         ax.set_title("trident_atla.py, the study's arms (last 10 episodes, mean of 50 iterations)", fontsize=10)
+        ax.legend(fontsize=7, ncol=2, loc="upper center", bbox_to_anchor=(0.5, -0.16))  # below: the curves fill it
     ax.set_ylabel("episode return")
-    if len(runs) == 1:
-        ax.legend(fontsize=8)
-    else:  # below the axes: the curves fill them
-        ax.legend(fontsize=7, ncol=2, loc="upper center", bbox_to_anchor=(0.5, -0.16))
     ax.grid(alpha=0.3)
     fig.tight_layout()
     os.makedirs(os.path.dirname(os.path.abspath(args.png)), exist_ok=True)

@@ -211,8 +211,7 @@ def test_resume_goes_on_with_the_eps_ramp_where_it_stopped(tmp_path):
     torch.save(longer, tmp_path / "start.pt")
     result = run(["--resume", str(tmp_path / "start.pt")], tmp_path)
     assert result.returncode == 0, result.stderr
-    scales = [float(line.split("eps_scale ")[1].split()[0]) for line in result.stdout.splitlines()
-              if line.startswith("iter ")]
+    scales = read(result.stdout, "eps_scale")
     assert scales == [4 / 6, 5 / 6] or np.allclose(scales, [0.667, 0.833], atol=1e-3)
     now = torch.load(tmp_path / "start.pt", weights_only=True)
     assert len(now["resume"]["adversary_curve"]["step"]) == 6
