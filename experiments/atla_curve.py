@@ -3,6 +3,10 @@ of the clean episodes, per iteration (the last 10 episodes of each kind), from t
 
     python experiments/atla_curve.py runs/<run>/adversary.pt --png docs/trident_atla_curve.png
     python experiments/atla_curve.py A.pt B.pt --labels "defaults" "--sa-kappa 0" --png docs/study.png
+    python experiments/atla_curve.py A.pt B.pt --table
+
+--table prints the means per million env steps (both phases) of both curves, as docs/robustness.md's tables; a
+million not finished is in parentheses.
 
 One file: both curves against the run's env steps (both phases). Several (the study's arms, whose phases differ):
 each run's clean-episode curve, smoothed over 50 iterations, against the agent's own steps (its phases' share of
@@ -28,6 +32,32 @@ def read(path):
         sys.exit(f"atla_curve.py: error: {path}: not a trident_atla adversary.pt ({type(e).__name__})")
 
 
+def per_million(steps, x):
+    """The mean of the finite values of x in each million env steps, as text; a million the run did not finish in
+    parentheses (left out below 10 iterations)."""
+    cells = []
+    for m in range(int(np.ceil(steps[-1] / 1e6))):
+        inside = (steps > m * 1e6) & (steps <= (m + 1) * 1e6)
+        if inside.sum() < 10:
+            break
+        mean = f"{np.nanmean(x[inside]):.0f}" if np.isfinite(x[inside]).any() else "-"
+        cells.append(mean if steps[-1] >= (m + 1) * 1e6 else f"({mean})")
+    return cells
+
+
+def table(runs, labels):
+    """docs/robustness.md's table of the study's arms: per run, its clean episodes and those under its adversary."""
+    width = max(len(per_million(steps, clean)) for steps, _, clean, _ in runs)
+    lines = ["| run | episodes | " + " | ".join(f"{m}-{m + 1}M" for m in range(width)) + " |",
+             "| --- | --- | " + " | ".join("---" for _ in range(width)) + " |"]
+    for (steps, attacked, clean, _), label in zip(runs, labels):
+        for kind, x in (("clean", clean), ("under the co-trained adversary", attacked)):
+            cells = per_million(steps, x)
+            lines.append(f"| {label if kind == 'clean' else ''} | {kind} | " + " | ".join(
+                cells + [""] * (width - len(cells))) + " |")
+    return "\n".join(lines)
+
+
 def smooth(x, window=50):
     """The mean of the last `window` finite values at each point (nan until there is one)."""
     out = np.full_like(x, np.nan)
@@ -42,11 +72,19 @@ if __name__ == "__main__":
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("adversary", nargs="+", help="the adversary.pt beside a trident_atla run's trident.pt")
     parser.add_argument("--labels", nargs="+", help="one per file, for the legend (default: the file names)")
-    parser.add_argument("--png", required=True)
+    parser.add_argument("--png", help="draw the curves to this file")
+    parser.add_argument("--table", action="store_true", help="print the means per million env steps")
     args = parser.parse_args()
     if args.labels and len(args.labels) != len(args.adversary):
         sys.exit(f"atla_curve.py: error: --labels: {len(args.labels)} labels for {len(args.adversary)} files")
+    if not (args.png or args.table):
+        sys.exit("atla_curve.py: error: nothing to do: give --png, --table or both")
     runs = [read(path) for path in args.adversary]
+    labels = args.labels or [os.path.basename(os.path.dirname(os.path.abspath(path))) for path in args.adversary]
+    if args.table:
+        print(table(runs, labels))
+    if not args.png:
+        sys.exit(0)
     import matplotlib
 
     matplotlib.use("Agg")
@@ -61,8 +99,7 @@ if __name__ == "__main__":
         ax.set_title(f"trident_atla.py, seed {run_args.get('seed')}: {int(steps[-1]):,} steps", fontsize=10)
         ax.legend(fontsize=8)
     else:
-        for k, ((steps, attacked, clean, run_args), path) in enumerate(zip(runs, args.adversary)):
-            label = args.labels[k] if args.labels else os.path.basename(os.path.dirname(os.path.abspath(path)))
+        for (steps, attacked, clean, run_args), label in zip(runs, labels):
             agent, adversary = run_args["agent_iterations"], run_args["adversary_iterations"]
             agent_steps = steps * agent / (agent + adversary) / 1e6
             line, = ax.plot(agent_steps, smooth(clean), label=f"{label}: clean episodes")

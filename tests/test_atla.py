@@ -237,3 +237,17 @@ def test_the_training_curve_plots_from_the_co_trained_adversary(tiny_checkpoints
     with pytest.raises(SystemExit) as e:  # the agent's checkpoint is not the adversary's
         runpy.run_path(script(os.path.join("experiments", "atla_curve.py")), run_name="__main__")
     assert "not a trident_atla adversary.pt" in str(e.value)
+
+
+def test_the_study_table_averages_each_million_env_steps_and_marks_the_unfinished_one():
+    import runpy
+
+    curve = runpy.run_path(script(os.path.join("experiments", "atla_curve.py")))
+    steps = 2048.0 * np.arange(1, 1201)  # 2.46M env steps: two millions done, the third not
+    values = np.where(steps <= 1e6, 1.0, np.where(steps <= 2e6, 3.0, 5.0))
+    values[:5] = np.nan  # the first iterations have no finished episode yet
+    assert curve["per_million"](steps, values) == ["1", "3", "(5)"]
+    assert curve["per_million"](steps[:490], values[:490]) == ["1"]  # 2 iterations into the next: left out
+    table = curve["table"]([(steps, values + 1, values, {})], ["arm"]).splitlines()
+    assert table[2] == "| arm | clean | 1 | 3 | (5) |"
+    assert table[3] == "|  | under the co-trained adversary | 2 | 4 | (6) |"
