@@ -47,14 +47,14 @@ def per_million(steps, x):
 
 def table(runs, labels):
     """docs/robustness.md's table of the study's arms: per run, its clean episodes and those under its adversary."""
-    width = max(len(per_million(steps, clean)) for steps, _, clean, _ in runs)
+    rows = [(label if kind == "clean" else "", kind, per_million(steps, x))
+            for (steps, attacked, clean, _), label in zip(runs, labels)
+            for kind, x in (("clean", clean), ("under the co-trained adversary", attacked))]
+    width = max(len(cells) for _, _, cells in rows)
     lines = ["| run | episodes | " + " | ".join(f"{m}-{m + 1}M" for m in range(width)) + " |",
              "| --- | --- | " + " | ".join("---" for _ in range(width)) + " |"]
-    for (steps, attacked, clean, _), label in zip(runs, labels):
-        for kind, x in (("clean", clean), ("under the co-trained adversary", attacked)):
-            cells = per_million(steps, x)
-            lines.append(f"| {label if kind == 'clean' else ''} | {kind} | " + " | ".join(
-                cells + [""] * (width - len(cells))) + " |")
+    lines += [f"| {label} | {kind} | " + " | ".join(cells + [""] * (width - len(cells))) + " |"
+              for label, kind, cells in rows]
     return "\n".join(lines)
 
 
