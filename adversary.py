@@ -106,6 +106,10 @@ class Args:
     """the run folder runs/<run_name> goes here: each adversary's adversary.pt and curve.png, tensorboard events"""
     checkpoint_every: int = 100_000
     """also write the checkpoints every N env steps (0: only at the end)"""
+    init: Optional[str] = None
+    """sa-rl, pa-ad: an adversary.pt of the same kind and shape (adversary.py's, or the one trident_atla.py co-trains)
+    whose policy and value weights start every member, in place of a fresh initialization; Adam and the reward
+    scale start fresh (how far a co-trained adversary is from a fresh one's strength: docs/robustness.md)"""
     resume: Optional[str] = None
     """any adversary.pt of a run to go on from: the whole run resumes (its flags, each member's weights, optimizer,
     reward scale and generator); a resumed run starts new episodes; other flags are ignored, but a larger
@@ -400,6 +404,24 @@ def save(path, member, info, threshold, state_dict, out_dim, curve, global_step,
     }, path)
 
 
+def init_weights(path, kind, obs_dim, out_dim, hidden):
+    """The weights of --init (data only), checked against this run's kind and shapes: one line and exit 2 if not."""
+    try:
+        checkpoint = torch.load(path, map_location="cpu", weights_only=True)
+        state, found = checkpoint["state_dict"], tuple(checkpoint.get(k) for k in ("kind", "obs_dim", "out_dim",
+                                                                                  "hidden"))
+    except Exception as e:
+        plumbing.fail(f"--init {path}: not an adversary.pt that adversary.py or trident_atla.py wrote "
+                      f"({type(e).__name__})")
+    layout = sb3_layout(obs_dim, out_dim, hidden)
+    if checkpoint.get("algo") != ALGO or not isinstance(state, dict) or set(state) != set(layout):
+        plumbing.fail(f"--init {path}: not an adversary.pt that adversary.py or trident_atla.py wrote")
+    if found != (kind, obs_dim, out_dim, hidden) or any(tuple(state[n].shape) != shape for n, shape in layout.items()):
+        plumbing.fail(f"--init {path}: a {found[0]} adversary of obs_dim {found[1]}, out_dim {found[2]}, hidden "
+                      f"{found[3]}; this run trains {kind} of {obs_dim}, {out_dim}, {hidden}")
+    return state
+
+
 def train_ppo(args, members, paths, victim, info, threshold, run_dir, resumed):
     """sa-rl and pa-ad: PPO as SB3 runs it (advantages normalized per minibatch, no value clipping, the gradient
     clipped to --max-grad-norm per member, rewards scaled by VecNormalize, a time-limit cut bootstrapped with
@@ -409,6 +431,9 @@ def train_ppo(args, members, paths, victim, info, threshold, run_dir, resumed):
     minibatch = batch // args.num_minibatches
     generators = [torch.Generator().manual_seed(m["seed"]) for m in members]
     policies = StackedPolicies(victim.obs_dim, out_dim, args.hidden, args.log_std_init, generators)
+    if args.init and not resumed:  # every member starts from the same given weights
+        for k in range(K):
+            policies.load_state_dict(k, init_weights(args.init, args.kind, victim.obs_dim, out_dim, args.hidden))
     optimizer, reward_scale = StackedAdam(policies.params), RewardScale(K, n, args.gamma)
     curves = [{"step": [], "victim_return": [], "flagged": []} for _ in members]
     global_step = 0
@@ -679,6 +704,11 @@ def setup(argv=None):
     victim, info = load_victim(args.victim)
     if resumed and resumed["checkpoint"]["victim"]["sha256"] != info["sha256"]:
         plumbing.fail(f"--resume {args.resume}: trained against another victim than {args.victim}")
+    if args.init and args.kind == "rs":
+        plumbing.fail("--init: rs trains a Q-function, not a policy to start from")
+    if args.init and not resumed:
+        init_weights(args.init, args.kind, victim.obs_dim, victim.obs_dim if args.kind == "sa-rl" else victim.act_dim,
+                     args.hidden)
     if max(args.kappa) > 0 and not hasattr(victim, "detect"):
         plumbing.fail(f"--kappa {max(args.kappa):g}: the victim {args.victim} has no detector")
     return args, resumed, victim, info

@@ -174,6 +174,30 @@ def test_an_adversary_trained_as_one_of_k_has_the_weights_it_has_alone(tiny_chec
     assert curves[0]["victim_return"] == pytest.approx(curves[1]["victim_return"], rel=1e-4)
 
 
+def test_an_adversary_started_with_init_begins_at_the_co_trained_adversarys_weights(tiny_checkpoints,
+                                                                                     tiny_adversaries, tmp_path,
+                                                                                     capsys):
+    """--init with trident_atla.py's co-trained adversary: at a learning rate too small to move them, both members
+    end with its weights, not a fresh initialization's; a file of another kind is refused in one line."""
+    victim = tiny_checkpoints["trident_atla"]
+    co_trained = os.path.join(os.path.dirname(victim), "adversary.pt")
+    flags = ["--victim", victim, *TINY, "--total-timesteps", "128", "--calibration-episodes", "0",
+             "--checkpoint-every", "0", "--output-dir", str(tmp_path)]
+    paths = adversary.main(*adversary.setup([*flags, "--init", co_trained, "--learning-rate", "1e-12", "1e-11"]))
+    given = torch.load(co_trained, weights_only=True)["state_dict"]
+    fresh = adversary.StackedPolicies(17, 17, 64, 0.0, [torch.Generator().manual_seed(1)]).state_dict(0)
+    for path in paths:
+        weights = torch.load(path, weights_only=True)["state_dict"]
+        for name in given:
+            torch.testing.assert_close(weights[name], given[name], atol=1e-6, rtol=0)
+        assert any(not torch.allclose(weights[n], fresh[n], atol=1e-3) for n in given)
+    with pytest.raises(SystemExit) as e:
+        adversary.setup([*flags, "--init", tiny_adversaries["pa-ad"]])
+    err = capsys.readouterr().err
+    assert e.value.code == 2 and "a pa-ad adversary of obs_dim 17, out_dim 6" in err and "Traceback" not in err
+    assert len(err.strip().splitlines()) == 1
+
+
 def test_pa_ads_fgsm_step_turns_the_victims_action_toward_the_direction(tiny_checkpoints):
     """PA-AD's actor maximises cos(change, d) + |change| (the published MuJoCo code has the sign flipped): the
     change it causes points along d, and more so than the opposite step's."""
@@ -368,6 +392,9 @@ def test_the_protocol_refuses_the_flags_it_sets(capsys):
     (["--victim", "{trident}", "--learning-rate", "0", "1e-3"], "--learning-rate must be a finite number > 0"),
     (["--victim", "{trident}", "--kind", "rs", "--seed", "1", "2"], "--kind rs trains one Q-function per run"),
     (["--victim", "{trident}", "--value-learning-rate", "-1"], "--value-learning-rate must be finite numbers > 0"),
+    (["--victim", "{trident}", "--init", "nowhere.pt"], "--init nowhere.pt: not an adversary.pt"),
+    (["--victim", "{trident}", "--init", "{trident}"], "not an adversary.pt that adversary.py or trident_atla.py"),
+    (["--victim", "{trident}", "--kind", "rs", "--init", "{trident}"], "--init: rs trains a Q-function"),
 ])
 def test_bad_adversary_flags_are_refused_in_one_line(flags, message, tiny_checkpoints, tmp_path, capsys,
                                                      monkeypatch):
