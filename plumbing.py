@@ -43,7 +43,7 @@ def parse_args(Args, argv=None):
 # Every flag a script may have, with its range; check_args checks those the script's Args has.
 AT_LEAST_ONE = ("num_envs", "num_steps", "seq_len", "num_minibatches", "update_epochs", "hidden", "threads",
                 "attack_steps", "rs_iterations", "agent_iterations", "adv_hidden", "adv_update_epochs",
-                "adv_num_minibatches", "sa_steps")
+                "adv_num_minibatches", "sa_steps", "adv_population")
 POSITIVE = ("learning_rate", "max_grad_norm", "clip_coef", "adv_learning_rate", "adv_value_learning_rate",
             "adv_clip_coef")
 NON_NEGATIVE = ("eps", "ent_coef", "vf_coef", "lambda_d", "pred_coef", "focal_gamma", "kappa", "noise_std", "rs_eps",

@@ -173,6 +173,9 @@ class Args:
     """the adversary's PPO minibatches (of single steps: it has no memory): 320 Adam steps per 2048, as adversary.py"""
     adv_agent_phase_actions: Literal["mean", "sample"] = "mean"
     """how the adversary acts in the agent's phases: its mean (as eval.py scores it) or a sample (as it trains)"""
+    adv_population: int = 1
+    """N co-trained adversaries (1: ATLA's one): each attacked episode of the agent's phases draws one of them, and
+    the adversary phases train them in turn, each on every env of its phase; written adversary.pt, adversary_1.pt"""
 
     # the SA regularizer (SA-PPO)
     sa_kappa: float = 0.03
@@ -616,21 +619,27 @@ if __name__ == "__main__":
 
     agent = Agent(obs_dim, act_dim, args.hidden, args.log_std_init).to(device)  # Alg. 1 l.1
     optimizer = torch.optim.Adam(agent.parameters(), lr=args.learning_rate, eps=1e-5, fused=True)  # one kernel per step
-    with torch.random.fork_rng():  # the adversary has its own seed and random stream: the agent's are the mixture's
+    with torch.random.fork_rng():  # the adversaries have their own seed and random stream; the agent's: the mixture's
         torch.manual_seed(args.seed + 1)
-        adversary = Adversary(obs_dim, args.adv_hidden, args.adv_log_std_init).to(device)
-    adv_optimizer = torch.optim.Adam([  # the policy's and the value's step sizes, as ATLA's two optimizers
+        adversaries = [Adversary(obs_dim, args.adv_hidden, args.adv_log_std_init).to(device)
+                       for _ in range(args.adv_population)]
+    adv_optimizers = [torch.optim.Adam([  # the policy's and the value's step sizes, as ATLA's two optimizers
         {"params": [*adversary.actor_mean.parameters(), adversary.actor_logstd], "lr": args.adv_learning_rate},
         {"params": adversary.critic.parameters(), "lr": args.adv_value_learning_rate}], eps=1e-5, fused=True)
+        for adversary in adversaries]
     adv_generator = torch.Generator(device=device).manual_seed(args.seed + 1)  # the adversary's action noise
     adversary_curve = {"step": [], "return_under_adversary": [], "clean_return": []}  # logged per iteration
     global_step, start_iteration = 0, 1
     if resumed:  # the agent, optimizer, normalizers and random states where the checkpoint left them
         global_step, start_iteration = plumbing.restore_training(args.resume, resumed, agent, optimizer, envs,
                                                                  attack_rng)
-        try:  # and the adversary's
-            adversary.load_state_dict(resumed["resume"]["adversary"])
-            adv_optimizer.load_state_dict(resumed["resume"]["adversary_optimizer"])
+        try:  # and the adversaries' (a checkpoint written before --adv-population holds one, as "adversary")
+            saved = resumed["resume"]
+            for adversary, adv_optimizer, state, optimizer_state in zip(
+                    adversaries, adv_optimizers, saved.get("adversaries") or [saved["adversary"]],
+                    saved.get("adversary_optimizers") or [saved["adversary_optimizer"]], strict=True):
+                adversary.load_state_dict(state)
+                adv_optimizer.load_state_dict(optimizer_state)
             adv_generator.set_state(resumed["resume"]["adversary_rng"])
             adversary_curve = resumed["resume"].get("adversary_curve", adversary_curve)
         except (KeyError, ValueError, TypeError, RuntimeError) as e:
@@ -669,6 +678,7 @@ if __name__ == "__main__":
     # TRY NOT TO MODIFY: start the game
     start_time, start_step = time.time(), global_step
     rollout_seconds = update_seconds = 0.0
+    adv_pg_loss = adv_v_loss = float("nan")  # until a phase of the adversary has steps to learn from
     first_seed = args.seed + (start_iteration - 1) * args.num_envs  # a resumed run starts new episodes
     next_obs_np, _ = envs.reset(seed=[first_seed + i for i in range(args.num_envs)])
     next_obs = torch.as_tensor(next_obs_np, dtype=torch.float32, device=device)
@@ -678,6 +688,8 @@ if __name__ == "__main__":
     episodic_returns, adversary_returns = [], []  # the mixture's and the clean episodes, the learned adversary's
     learned_episode = torch.zeros(args.num_envs, dtype=torch.bool, device=device)  # the learned adversary's envs
     clean_episode = torch.zeros(args.num_envs, dtype=torch.bool, device=device)  # the envs no attack touches
+    episode_adversary = torch.zeros(args.num_envs, dtype=torch.long, device=device)  # which adversary, in the agent's
+    env_index = torch.arange(args.num_envs, device=device)
     clean_returns = []
 
     for iteration in range(start_iteration, args.num_iterations + 1):  # Alg. 1 l.2
@@ -688,6 +700,8 @@ if __name__ == "__main__":
         iteration_start = time.time()
         # ATLA: agent_iterations with the adversary fixed, then adversary_iterations with the agent fixed
         adversary_phase = (iteration - 1) % (args.agent_iterations + args.adversary_iterations) >= args.agent_iterations
+        cycle = (iteration - 1) // (args.agent_iterations + args.adversary_iterations)
+        training = cycle % args.adv_population  # the adversary this cycle's phase trains: each in turn
         eps_scale = min(1.0, (iteration - 1) / (args.eps_warmup * args.num_iterations)) if args.eps_warmup else 1.0
         attack_scale = eps_scale if args.attack_warmup else 1.0  # the regularizer's ramp, or full eps at once (ATLA)
 
@@ -712,17 +726,23 @@ if __name__ == "__main__":
             if args.adv_share > 0:
                 drawn = torch.from_numpy(attack_rng.random(args.num_envs) < args.adv_share).to(device)
                 learned_episode = torch.where(new_episode, drawn & ~clean_episode, learned_episode)
+            if args.adv_population > 1:  # and which of the adversaries attacks it in the agent's phases
+                drawn = torch.from_numpy(attack_rng.integers(args.adv_population, size=args.num_envs)).to(device)
+                episode_adversary = torch.where(new_episode, drawn, episode_adversary)
             learned_mask = (learned_episode | adversary_phase) & ~clean_episode  # in its own phase, every attacked env
             attack_mask = attack_mask & ~clean_episode
             adv_obs[step] = agent.normalize(next_obs)
-            with torch.no_grad():  # a ~ N(mu(s), sigma), from the adversary's own generator; its mean if so asked
-                adv_dist = adversary.dist(adv_obs[step])
+            with torch.no_grad():  # a ~ N(mu(s), sigma) of each env's adversary, from their own generator; or its mean
+                acting = torch.full_like(episode_adversary, training) if adversary_phase else episode_adversary
+                dists = [adversary.dist(adv_obs[step]) for adversary in adversaries]  # each on every env: (B, obs_dim)
+                adv_dist = Normal(torch.stack([d.mean for d in dists])[acting, env_index],
+                                  torch.stack([d.stddev for d in dists])[acting, env_index])
                 adv_actions[step] = adv_dist.mean + adv_dist.stddev * torch.randn(
                     adv_dist.mean.shape, generator=adv_generator, device=device)
                 if not adversary_phase and args.adv_agent_phase_actions == "mean":
                     adv_actions[step] = adv_dist.mean
                 adv_logprobs[step] = adv_dist.log_prob(adv_actions[step]).sum(-1)
-                adv_values[step] = adversary.get_value(adv_obs[step])
+                adv_values[step] = adversaries[training].get_value(adv_obs[step])
                 adv_steps[step] = learned_mask
             # l.7-10: the attacks where attacked, the LSTM step on what the agent sees, a_t; into the storage (l.12)
             (seen_norm[step], clean_norm[step], rollout_features[step], lstm_state, actions[step],
@@ -743,7 +763,7 @@ if __name__ == "__main__":
                 final_obs = torch.as_tensor(np.stack(infos["final_obs"][idx]), dtype=torch.float32, device=device)
                 reward[idx] += truncation_bootstrap(agent, final_obs, lstm_state, idx, args.gamma)
                 with torch.no_grad():
-                    adv_bootstrap[step, idx] = args.gamma * adversary.get_value(agent.normalize(final_obs))
+                    adv_bootstrap[step, idx] = args.gamma * adversaries[training].get_value(agent.normalize(final_obs))
             rewards[step] = reward
             next_obs = torch.as_tensor(next_obs_np, dtype=torch.float32, device=device)
             next_done = np.logical_or(terminations, truncations)
@@ -858,11 +878,11 @@ if __name__ == "__main__":
                 break
         if adversary_phase and adv_steps.sum() >= args.adv_num_minibatches:  # ---- the adversary's PPO update ----
             with torch.no_grad():
-                adv_next_value = adversary.get_value(agent.normalize(next_obs))
+                adv_next_value = adversaries[training].get_value(agent.normalize(next_obs))
                 adv_advantages, adv_returns = adversary_gae(agent_rewards, adv_bootstrap, adv_values, starts,
                                                             adv_next_value, next_start, args)
             attacked_steps = adv_steps.flatten()  # the clean episodes' steps are not its
-            adv_pg_loss, adv_v_loss = adversary_update(adversary, adv_optimizer, *(
+            adv_pg_loss, adv_v_loss = adversary_update(adversaries[training], adv_optimizers[training], *(
                 x.reshape(args.batch_size, *x.shape[2:])[attacked_steps]  # (num_steps, num_envs, ...) -> (N, ...)
                 for x in (adv_obs, adv_actions, adv_logprobs, adv_advantages, adv_returns)), args)
         update_seconds += time.time() - update_start
@@ -910,12 +930,13 @@ if __name__ == "__main__":
         if args.save_model and (iteration == args.num_iterations or  # the last, and every --checkpoint-every
                                 args.checkpoint_every and iteration % args.checkpoint_every == 0):
             plumbing.save_checkpoint(checkpoint_path, ALGO, agent, args, global_step, iteration,  # atomic
-                                     {**plumbing.resume_state(optimizer, envs, attack_rng),  # and the adversary's
-                                      "adversary": adversary.state_dict(), "adversary_optimizer":
-                                      adv_optimizer.state_dict(), "adversary_rng": adv_generator.get_state(),
-                                      "adversary_curve": adversary_curve})
-            save_adversary(os.path.join(os.path.dirname(checkpoint_path), "adversary.pt"), adversary, args,
-                           checkpoint_path, obs_dim, act_dim, global_step, adversary_curve)
+                                     {**plumbing.resume_state(optimizer, envs, attack_rng),  # and the adversaries'
+                                      "adversaries": [adversary.state_dict() for adversary in adversaries],
+                                      "adversary_optimizers": [o.state_dict() for o in adv_optimizers],
+                                      "adversary_rng": adv_generator.get_state(), "adversary_curve": adversary_curve})
+            for k, adversary in enumerate(adversaries):  # adversary.pt, adversary_1.pt, ...
+                save_adversary(os.path.join(os.path.dirname(checkpoint_path), f"adversary{f'_{k}' if k else ''}.pt"),
+                               adversary, args, checkpoint_path, obs_dim, act_dim, global_step, adversary_curve)
 
     if args.save_model:
         print(f"model saved to {checkpoint_path}")

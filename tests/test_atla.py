@@ -60,7 +60,7 @@ def test_each_phase_trains_its_own_side_and_resume_restores_the_adversary(tiny_c
     """The tiny run ended on an adversary phase. Going on for one iteration (an agent phase) moves the agent and
     keeps the adversary it restored; one more (an adversary phase) moves the adversary and keeps the agent."""
     done = torch.load(tiny_checkpoints["trident_atla"], weights_only=True)
-    assert done["iteration"] == 4 and done["resume"]["adversary"]
+    assert done["iteration"] == 4 and len(done["resume"]["adversaries"]) == 1
     previous = done
     for iteration in (5, 6):
         (tmp_path / str(iteration)).mkdir()
@@ -71,10 +71,17 @@ def test_each_phase_trains_its_own_side_and_resume_restores_the_adversary(tiny_c
         now = torch.load(tmp_path / str(iteration) / "start.pt", weights_only=True)  # a resumed run writes there
         assert now["iteration"] == iteration
         agent_moved = any(not torch.equal(v, agent_params(previous)[k]) for k, v in agent_params(now).items())
-        adversary_moved = any(not torch.equal(v, previous["resume"]["adversary"][k])
-                              for k, v in now["resume"]["adversary"].items())
+        adversary_moved = any(not torch.equal(v, previous["resume"]["adversaries"][0][k])
+                              for k, v in now["resume"]["adversaries"][0].items())
         assert (agent_moved, adversary_moved) == ((True, False) if iteration == 5 else (False, True))
         previous = now
+    torch.save(previous, tmp_path / "one_adversary.pt")  # a checkpoint from before --adv-population resumes
+    one = previous["resume"]
+    one["adversary"], one["adversary_optimizer"] = one.pop("adversaries")[0], one.pop("adversary_optimizers")[0]
+    torch.save(dict(previous, args=dict(previous["args"], total_timesteps=7 * 128)), tmp_path / "old.pt")
+    result = run(["--resume", str(tmp_path / "old.pt")], tmp_path)
+    assert result.returncode == 0 and len(torch.load(tmp_path / "old.pt", weights_only=True)["resume"][
+        "adversaries"]) == 1, result.stderr
     del previous["resume"]["adversary"]
     torch.save(previous, tmp_path / "no_adversary.pt")
     result = run(["--resume", str(tmp_path / "no_adversary.pt")], tmp_path)
@@ -96,6 +103,7 @@ def test_each_phase_trains_its_own_side_and_resume_restores_the_adversary(tiny_c
     (["--sa-kappa", "inf"], "--sa-kappa must be a finite number >= 0"),
     (["--sa-steps", "0"], "--sa-steps must be >= 1"),
     (["--adv-agent-phase-actions", "max"], "adv-agent-phase-actions"),
+    (["--adv-population", "0"], "--adv-population must be >= 1"),
 ])
 def test_bad_adversary_flags_are_refused_in_one_line(flags, message, tmp_path, capsys, monkeypatch):
     monkeypatch.chdir(tmp_path)
@@ -103,6 +111,33 @@ def test_bad_adversary_flags_are_refused_in_one_line(flags, message, tmp_path, c
     assert code == 2 and message in err, err
     assert "Traceback" not in err and len(err.strip().splitlines()) == 1
     assert not os.path.exists(tmp_path / "runs")
+
+
+def test_a_population_trains_its_adversaries_in_turn_and_writes_each(tmp_path):
+    """--adv-population 2: the first cycle's adversary phase moves adversary 0 alone, the second's adversary 1 alone
+    (the agent's phases attack with both); each is written, and a resumed run goes on with both."""
+    flags = [*TINY_FLAGS["trident_atla"][:-6], "--adv-update-epochs", "1", "--adv-population", "2", "--accel", "off",
+             "--clean-share", "0"]  # every env attacked: each phase has steps to learn from
+    with torch.random.fork_rng():  # the adversaries' initial weights, as the script draws them (seed 1)
+        torch.manual_seed(2)
+        initial = [atla.Adversary(OBS_DIM).state_dict() for _ in range(2)]
+    moved = []
+    for iterations in (2, 4):
+        (tmp_path / str(iterations)).mkdir()
+        result = run([*flags, "--total-timesteps", str(iterations * 128)], tmp_path / str(iterations))
+        assert result.returncode == 0, result.stderr
+        (path,) = glob.glob(str(tmp_path / str(iterations) / "runs" / "*" / "trident.pt"))
+        states = torch.load(path, weights_only=True)["resume"]["adversaries"]
+        moved.append([any(not torch.equal(s[k], i[k]) for k in i) for s, i in zip(states, initial)])
+        for name in ("adversary.pt", "adversary_1.pt"):
+            assert torch.load(os.path.join(os.path.dirname(path), name), weights_only=True)["kind"] == "sa-rl"
+    assert moved == [[True, False], [True, True]]
+    longer = torch.load(path, weights_only=True)
+    torch.save(dict(longer, args=dict(longer["args"], total_timesteps=6 * 128)), tmp_path / "start.pt")
+    result = run(["--resume", str(tmp_path / "start.pt")], tmp_path)
+    assert result.returncode == 0, result.stderr
+    again = torch.load(tmp_path / "start.pt", weights_only=True)["resume"]["adversaries"]
+    assert [any(not torch.equal(a[k], b[k]) for k in a) for a, b in zip(again, states)] == [True, False]
 
 
 def test_the_adversary_learns_to_lower_the_agents_reward():
@@ -175,7 +210,7 @@ def test_the_co_trained_adversary_is_scored_by_eval(tiny_checkpoints, tmp_path, 
     saved = torch.load(adversary, weights_only=True)
     assert saved["algo"] == "adversary" and saved["kind"] == "sa-rl" and saved["global_step"] == 512
     done = torch.load(path, weights_only=True)
-    w = done["resume"]["adversary"]
+    w = done["resume"]["adversaries"][0]
     assert torch.equal(saved["state_dict"]["action_net.weight"], w["actor_mean.4.weight"])
     assert torch.equal(saved["state_dict"]["log_std"], w["actor_logstd"][0])
     out = tmp_path / "scored.json"
