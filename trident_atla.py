@@ -1,9 +1,10 @@
 # TRIDENT trained by ATLA's recipe (Zhang et al. 2021, "Robust RL on State Observations with Learned Optimal
 # Adversary"), with the SA regularizer (Zhang et al. 2020) and the detector kept: an SA-RL adversary (an MLP policy
 # on the clean normalized observation, perturbation eps * sqrt(Var[s]) * hardtanh(a), reward minus the agent's) is
-# trained by PPO at the published settings in phases that alternate 1:1 with the agent's; in the agent's phases it
-# attacks every step of the attacked episodes (--adv-share of them; the others get trident_mixture.py's mixture at
-# --p-attack), and --clean-share of the episodes are clean, which the detector needs. The agent's loss adds
+# trained by PPO at the published settings in phases that alternate 1:1 with the agent's (--adv-population: N of
+# them, trained in turn, each attacked episode drawing one); in the agent's phases it attacks every step of the
+# attacked episodes (--adv-share of them; the others get trident_mixture.py's mixture at --p-attack), and
+# --clean-share of the episodes are clean, which the detector needs. The agent's loss adds
 # sa_kappa * max over the eps ball (SGLD) of sum(((mu(s_hat) - mu(s)) / sigma)^2), along whole TBPTT sequences. The
 # detector labels every perturbed step, the learned adversary's too. The co-trained adversary is written beside
 # the agent as adversary.pt, which eval.py --adversary scores. A copy of trident_mixture.py changed only there.
