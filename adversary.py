@@ -432,8 +432,9 @@ def train_ppo(args, members, paths, victim, info, threshold, run_dir, resumed):
     generators = [torch.Generator().manual_seed(m["seed"]) for m in members]
     policies = StackedPolicies(victim.obs_dim, out_dim, args.hidden, args.log_std_init, generators)
     if args.init and not resumed:  # every member starts from the same given weights
+        given = init_weights(args.init, args.kind, victim.obs_dim, out_dim, args.hidden)
         for k in range(K):
-            policies.load_state_dict(k, init_weights(args.init, args.kind, victim.obs_dim, out_dim, args.hidden))
+            policies.load_state_dict(k, given)
     optimizer, reward_scale = StackedAdam(policies.params), RewardScale(K, n, args.gamma)
     curves = [{"step": [], "victim_return": [], "flagged": []} for _ in members]
     global_step = 0
