@@ -75,8 +75,7 @@ def test_each_phase_trains_its_own_side_and_resume_restores_the_adversary(tiny_c
                               for k, v in now["resume"]["adversaries"][0].items())
         assert (agent_moved, adversary_moved) == ((True, False) if iteration == 5 else (False, True))
         previous = now
-    torch.save(previous, tmp_path / "one_adversary.pt")  # a checkpoint from before --adv-population resumes
-    one = previous["resume"]
+    one = previous["resume"]  # a checkpoint from before --adv-population, its one adversary alone, resumes
     one["adversary"], one["adversary_optimizer"] = one.pop("adversaries")[0], one.pop("adversary_optimizers")[0]
     torch.save(dict(previous, args=dict(previous["args"], total_timesteps=7 * 128)), tmp_path / "old.pt")
     result = run(["--resume", str(tmp_path / "old.pt")], tmp_path)
@@ -114,8 +113,8 @@ def test_bad_adversary_flags_are_refused_in_one_line(flags, message, tmp_path, c
 
 
 def test_a_population_trains_its_adversaries_in_turn_and_writes_each(tmp_path):
-    """--adv-population 2: the first cycle's adversary phase moves adversary 0 alone, the second's adversary 1 alone
-    (the agent's phases attack with both); each is written, and a resumed run goes on with both."""
+    """--adv-population 2: the first cycle's adversary phase moves adversary 0 alone, the second's adversary 1 alone;
+    each is written, and a resumed run goes on with both (its third cycle trains adversary 0 again)."""
     flags = [*TINY_FLAGS["trident_atla"][:-6], "--adv-update-epochs", "1", "--adv-population", "2", "--accel", "off",
              "--clean-share", "0"]  # every env attacked: each phase has steps to learn from
     with torch.random.fork_rng():  # the adversaries' initial weights, as the script draws them (seed 1)
