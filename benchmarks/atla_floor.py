@@ -9,9 +9,11 @@ against Agent.unroll here first). A minibatch step is the script's: the sequence
 SA regularizer (two SGLD steps, each an unroll and a backward to the input, then one more unroll), one backward
 and one Adam step. One agent phase takes 40 of them and covers 4096 env steps (its own 2048 and the adversary
 phase's 2048), so 4096 / (40 x the step's seconds) is a ceiling on the script's steps per second. The GEMM rate
-is the best of the matmuls the update is made of, at its shapes: its FLOP count over that rate is the update's
-floor at this core's achieved arithmetic speed. --script-steps also runs trident_atla.py itself at its defaults on
-one thread, in the same run, for the ratio of each ceiling to its steps per second (imports excluded).
+is the best of the matmuls the update is made of, at its shapes. The FLOPs are torch's FlopCounterMode's count of the
+same step run through the LSTM cell's equations (the same function as nn.LSTM: every matmul that the forward and
+autograd's backward run); their count over that rate is the update's floor at this core's arithmetic speed.
+--script-steps also runs trident_atla.py itself at its defaults on one thread, in the same run, for the ratio of
+each ceiling to its steps per second (imports excluded).
 """
 import argparse
 import json
@@ -22,6 +24,8 @@ import sys
 import time
 
 import torch
+import torch.nn.functional as F
+from torch.utils.flop_counter import FlopCounterMode
 
 ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 sys.path.insert(0, ROOT)
@@ -43,26 +47,32 @@ def seconds(fn, repeats):
     return best
 
 
-def update_flops():
-    """FLOPs of one minibatch step (multiply-adds count 2): the LSTM's gates and the heads' layers, forward; a
-    backward costs twice its forward (input and weight gradients), the SGLD's once (input gradients only)."""
-    rows = SEQ_LEN * SEQUENCES
-    lstm = 2 * rows * 4 * HIDDEN * (OBS + HIDDEN)
-    layer = lambda n_in, n_out: 2 * rows * n_in * n_out  # noqa: E731
-    actor, critic = layer(HIDDEN, HIDDEN) + layer(HIDDEN, ACT), layer(HIDDEN, HIDDEN) + layer(HIDDEN, 1)
-    detector = layer(HIDDEN, HIDDEN) + layer(HIDDEN, OBS) + layer(OBS, 64) + layer(64, 64) + layer(64, 1)
-    main = lstm + actor + critic + detector
-    sa_unroll = lstm + actor
-    return {"main forward and backward": 3 * main, "two SGLD steps": 2 * 2 * sa_unroll,
-            "the regularizer's unroll and backward": 3 * sa_unroll}
+def cell_unroll(agent, obs_norm, starts, init_state):
+    """Agent.unroll written as the LSTM cell's equations (the same function), so that torch's FlopCounterMode sees
+    every matmul of the forward and of the backward that autograd runs."""
+    h, c, features = init_state[0][0], init_state[1][0], []
+    for t in range(obs_norm.shape[0]):
+        keep = (1.0 - starts[t]).view(-1, 1)
+        h, c = h * keep, c * keep
+        gates = F.linear(obs_norm[t], agent.lstm.weight_ih_l0, agent.lstm.bias_ih_l0) + F.linear(
+            h, agent.lstm.weight_hh_l0, agent.lstm.bias_hh_l0)
+        i, f, g, o = gates.chunk(4, dim=1)
+        c = torch.sigmoid(f) * c + torch.sigmoid(i) * torch.tanh(g)
+        h = torch.sigmoid(o) * torch.tanh(c)
+        features.append(h)
+    return torch.stack(features)
 
 
-def main():
-    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    parser.add_argument("--repeats", type=int, default=20)
-    parser.add_argument("--script-steps", type=int, default=0, help="also run trident_atla.py for this many steps")
-    parser.add_argument("--json")
-    args = parser.parse_args()
+def counted_flops(fn):
+    """FLOPs of fn() as FlopCounterMode counts them (matmuls, forward and backward; a multiply-add counts 2)."""
+    with FlopCounterMode(display=False) as counter:
+        fn()
+    return counter.get_total_flops()
+
+
+def measure(repeats, script_steps=0):
+    """The report (a dict): the pieces' milliseconds and GFLOP, the matmul rates, the two ceilings, and with
+    script_steps the script's own steps per second."""
     torch.set_num_threads(1)
     torch.manual_seed(0)
     torch.distributions.Distribution.set_default_validate_args(False)
@@ -76,61 +86,73 @@ def main():
     labels, has_prev = (torch.rand(SEQ_LEN, SEQUENCES) < 0.5).float(), 1.0 - starts
     targs = atla.Args()
 
-    def main_loss():
+    with torch.no_grad():
+        clean_mean = agent.actor_mean(unroll(agent, obs, starts, init))  # mu(s), which SGLD holds fixed
+
+    def main_loss(unroll):
         features, logprob, entropy, value = atla.evaluate_sequences(agent, unroll, obs, starts, actions, init)
         detect = atla.detection_loss(agent, features, obs, obs, labels, has_prev, targs)[0]
         return features, logprob.mean() + value.mean() + entropy.mean() + detect
 
-    def forward_backward():
+    def forward_backward(unroll):
         agent.zero_grad()
-        main_loss()[1].backward()
+        main_loss(unroll)[1].backward()
 
-    def sgld():
-        with torch.no_grad():
-            clean_mean = agent.actor_mean(unroll(agent, obs, starts, init))
+    def sgld(unroll):
         atla.sgld_delta(agent, obs, starts, init, clean_mean, 0.15, 2, unroll)
 
-    def step():
-        features, loss = main_loss()
+    def step(unroll):
+        features, loss = main_loss(unroll)
         sa = atla.sa_regularizer(agent, obs, starts, init, agent.actor_mean(features).detach(), 0.15, 2, unroll)
         optimizer.zero_grad()
         (loss + 0.03 * sa).backward()
         atla.clip_grad_norms(agent, 0.5)
         optimizer.step()
 
-    timed = {name: seconds(fn, args.repeats) for name, fn in (
-        ("main forward and backward", forward_backward), ("two SGLD steps", sgld), ("the whole minibatch step", step))}
+    pieces = (("main forward and backward", forward_backward), ("two SGLD steps", sgld),
+              ("the whole minibatch step", step))
+    timed = {name: seconds(lambda: fn(unroll), repeats) for name, fn in pieces}
+    flops = {name: counted_flops(lambda: fn(cell_unroll)) for name, fn in pieces}
     rows = SEQ_LEN * SEQUENCES
     gemms = {"recurrent (16 x 256) @ (256 x 1024)": (torch.randn(SEQUENCES, HIDDEN), torch.randn(HIDDEN, 4 * HIDDEN)),
              "heads (512 x 256) @ (256 x 256)": (torch.randn(rows, HIDDEN), torch.randn(HIDDEN, HIDDEN)),
              "gates of all steps (512 x 273) @ (273 x 1024)": (torch.randn(rows, OBS + HIDDEN),
                                                                torch.randn(OBS + HIDDEN, 4 * HIDDEN))}
-    gflops = {name: 2 * a.shape[0] * a.shape[1] * b.shape[1] / seconds(lambda: a @ b, 50 * args.repeats) / 1e9
+    gflops = {name: 2 * a.shape[0] * a.shape[1] * b.shape[1] / seconds(lambda: a @ b, 50 * repeats) / 1e9
               for name, (a, b) in gemms.items()}
-    flops = update_flops()
     best_rate = max(gflops.values()) * 1e9
     per_phase = MINIBATCHES * EPOCHS
-    step_s = timed["the whole minibatch step"]
+    step_s, step_flops = timed["the whole minibatch step"], flops["the whole minibatch step"]
     result = {
         "torch": torch.__version__, "threads": 1, "unroll": unroll.__name__,
         "milliseconds": {k: 1e3 * v for k, v in timed.items()},
         "gemm_gflops": gflops,
-        "update_gflop_per_minibatch": {**{k: v / 1e9 for k, v in flops.items()}, "total": sum(flops.values()) / 1e9},
+        "gflop": {k: v / 1e9 for k, v in flops.items()},
         "update_seconds_per_phase": per_phase * step_s,
         "sps_ceiling_from_the_update": ENV_STEPS_PER_PHASE / (per_phase * step_s),
-        "sps_ceiling_at_the_best_gemm_rate": ENV_STEPS_PER_PHASE / (per_phase * sum(flops.values()) / best_rate),
-        "achieved_gflops_in_the_step": sum(flops.values()) / step_s / 1e9,
+        "sps_ceiling_at_the_best_gemm_rate": ENV_STEPS_PER_PHASE / (per_phase * step_flops / best_rate),
+        "achieved_gflops_in_the_step": step_flops / step_s / 1e9,
     }
-    if args.script_steps:
+    if script_steps:
         out = subprocess.run([sys.executable, os.path.join(ROOT, "trident_atla.py"), "--total-timesteps",
-                              str(args.script_steps), "--threads", "1", "--no-save-model", "--exp-name", "floor"],
+                              str(script_steps), "--threads", "1", "--no-save-model", "--exp-name", "floor"],
                              capture_output=True, text=True, check=True, cwd=ROOT).stdout
         sps = int(re.findall(r"SPS (\d+)", out)[-1])
         rollout, update = map(float, re.search(r"seconds: rollout ([\d.]+) update ([\d.]+)", out).groups())
-        result["script"] = {"steps": args.script_steps, "sps": sps, "rollout_seconds": rollout,
+        result["script"] = {"steps": script_steps, "sps": sps, "rollout_seconds": rollout,
                             "update_seconds": update, "ceiling_from_the_update_over_sps":
                             result["sps_ceiling_from_the_update"] / sps,
                             "ceiling_at_the_best_gemm_rate_over_sps": result["sps_ceiling_at_the_best_gemm_rate"] / sps}
+    return result
+
+
+def main():
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("--repeats", type=int, default=20)
+    parser.add_argument("--script-steps", type=int, default=0, help="also run trident_atla.py for this many steps")
+    parser.add_argument("--json")
+    args = parser.parse_args()
+    result = measure(args.repeats, args.script_steps)
     print(json.dumps(result, indent=1))
     if args.json:
         with open(args.json, "w") as f:

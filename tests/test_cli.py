@@ -169,6 +169,32 @@ def test_the_profile_splits_a_tiny_atla_run_into_its_pieces(tmp_path, monkeypatc
         profile_cpu.main()
 
 
+def test_the_update_floor_counts_the_flops_of_the_scripts_own_step(monkeypatch):
+    """benchmarks/atla_floor.py counts FLOPs on the LSTM cell's equations: they must give the script's unroll (an
+    episode start inside a sequence), the regularizer must add FLOPs beyond the main pass and its SGLD, and the
+    ceiling must be 4096 env steps over 40 minibatch steps (no timing asserted)."""
+    monkeypatch.syspath_prepend(os.path.dirname(script("benchmarks/atla_floor.py")))
+    import atla_floor
+    import torch
+    import trident_atla
+
+    torch.manual_seed(0)
+    agent = trident_atla.Agent(17, 6, 32)
+    obs, starts = torch.randn(8, 3, 17), torch.zeros(8, 3)
+    starts[4, 1] = 1
+    init = (torch.randn(1, 3, 32), torch.randn(1, 3, 32))
+    torch.testing.assert_close(atla_floor.cell_unroll(agent, obs, starts, init),
+                               trident_atla.Agent.unroll(agent, obs, starts, init))
+    threads = torch.get_num_threads()
+    try:
+        report = atla_floor.measure(repeats=1)
+    finally:
+        torch.set_num_threads(threads)
+    gflop, ms = report["gflop"], report["milliseconds"]
+    assert gflop["the whole minibatch step"] > gflop["main forward and backward"] + gflop["two SGLD steps"] > 0
+    assert report["sps_ceiling_from_the_update"] == pytest.approx(4096 / (40 * ms["the whole minibatch step"] / 1e3))
+
+
 def test_benchmark_runs_its_entries_and_writes_json(tmp_path):
     """The benchmark's plumbing (no timing is asserted): the two floors and TRIDENT, one round, one rollout."""
     out = tmp_path / "bench.json"
