@@ -152,6 +152,10 @@ def main():
     parser.add_argument("--script-steps", type=int, default=0, help="also run trident_atla.py for this many steps")
     parser.add_argument("--json")
     args = parser.parse_args()
+    if args.repeats < 1:
+        parser.error(f"--repeats must be at least 1 (got {args.repeats})")
+    if args.script_steps and args.script_steps < ENV_STEPS_PER_PHASE:  # one agent and one adversary iteration
+        parser.error(f"--script-steps must be 0 or at least {ENV_STEPS_PER_PHASE} (got {args.script_steps})")
     result = measure(args.repeats, args.script_steps)
     print(json.dumps(result, indent=1))
     if args.json:

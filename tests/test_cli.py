@@ -169,10 +169,10 @@ def test_the_profile_splits_a_tiny_atla_run_into_its_pieces(tmp_path, monkeypatc
         profile_cpu.main()
 
 
-def test_the_update_floor_counts_the_flops_of_the_scripts_own_step(monkeypatch):
+def test_the_update_floor_counts_the_flops_of_the_scripts_own_step(monkeypatch, capsys):
     """benchmarks/atla_floor.py counts FLOPs on the LSTM cell's equations: they must give the script's unroll (an
     episode start inside a sequence), the regularizer must add FLOPs beyond the main pass and its SGLD, and the
-    ceiling must be 4096 env steps over 40 minibatch steps (no timing asserted)."""
+    ceiling must be 4096 env steps over 40 minibatch steps (no timing asserted); bad flags get one line, exit 2."""
     monkeypatch.syspath_prepend(os.path.dirname(script("benchmarks/atla_floor.py")))
     import atla_floor
     import torch
@@ -193,6 +193,12 @@ def test_the_update_floor_counts_the_flops_of_the_scripts_own_step(monkeypatch):
     gflop, ms = report["gflop"], report["milliseconds"]
     assert gflop["the whole minibatch step"] > gflop["main forward and backward"] + gflop["two SGLD steps"] > 0
     assert report["sps_ceiling_from_the_update"] == pytest.approx(4096 / (40 * ms["the whole minibatch step"] / 1e3))
+    for flags, message in ((["--repeats", "0"], "--repeats must be at least 1"),
+                           (["--script-steps", "100"], "--script-steps must be 0 or at least 4096")):
+        monkeypatch.setattr(sys, "argv", ["atla_floor.py", *flags])
+        with pytest.raises(SystemExit) as exit_info:
+            atla_floor.main()
+        assert exit_info.value.code == 2 and message in capsys.readouterr().err
 
 
 def test_benchmark_runs_its_entries_and_writes_json(tmp_path):
