@@ -29,8 +29,10 @@ from torch.utils.flop_counter import FlopCounterMode
 
 ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 sys.path.insert(0, ROOT)
+sys.path.insert(0, os.path.dirname(os.path.abspath(__file__)))
 import accel  # noqa: E402
 import trident_atla as atla  # noqa: E402
+from atla_speed import script_stdout  # noqa: E402
 
 SEQ_LEN, SEQUENCES, MINIBATCHES, EPOCHS, OBS, ACT, HIDDEN = 32, 16, 4, 10, 17, 6, 256
 ENV_STEPS_PER_PHASE = 2 * 8 * 256  # the agent's rollout and the adversary phase's
@@ -134,9 +136,10 @@ def measure(repeats, script_steps=0):
         "achieved_gflops_in_the_step": step_flops / step_s / 1e9,
     }
     if script_steps:
-        out = subprocess.run([sys.executable, os.path.join(ROOT, "trident_atla.py"), "--total-timesteps",
-                              str(script_steps), "--threads", "1", "--no-save-model", "--exp-name", "floor"],
-                             capture_output=True, text=True, check=True, cwd=ROOT).stdout
+        process = subprocess.Popen([sys.executable, os.path.join(ROOT, "trident_atla.py"), "--total-timesteps",
+                                    str(script_steps), "--threads", "1", "--no-save-model", "--exp-name", "floor"],
+                                   stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, cwd=ROOT)
+        out = script_stdout(process, "trident_atla.py")
         sps = int(re.findall(r"SPS (\d+)", out)[-1])
         rollout, update = map(float, re.search(r"seconds: rollout ([\d.]+) update ([\d.]+)", out).groups())
         result["script"] = {"steps": script_steps, "sps": sps, "rollout_seconds": rollout,

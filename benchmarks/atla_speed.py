@@ -21,11 +21,16 @@ sys.path.insert(0, os.path.dirname(os.path.abspath(__file__)))
 from adversary_speed import baseline_tree  # noqa: E402
 
 
-def last_sps(process, name):
+def script_stdout(process, name):
+    """A training run's stdout once it ends; one line and exit if it failed."""
     out, err = process.communicate()
     if process.returncode != 0:
-        sys.exit(f"atla_speed.py: error: {name} failed: {err.strip().splitlines()[-1:]}")
-    return int(re.findall(r"SPS (\d+)", out)[-1])
+        sys.exit(f"{os.path.basename(sys.argv[0])}: error: {name} failed: {err.strip().splitlines()[-1:]}")
+    return out
+
+
+def last_sps(process, name):
+    return int(re.findall(r"SPS (\d+)", script_stdout(process, name))[-1])
 
 
 if __name__ == "__main__":
