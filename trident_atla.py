@@ -177,6 +177,9 @@ class Args:
     adv_population: int = 1
     """N co-trained adversaries (1: ATLA's one): each attacked episode of the agent's phases draws one of them, and
     the adversary phases train them in turn, each on every env of its phase; written adversary.pt, adversary_1.pt"""
+    adv_reset_every: int = 0
+    """re-initialize the adversaries (weights and optimizer) every this many cycles, counted back from the last, so
+    that the final one has learned in the last cycles alone (0: never, ATLA's; 488 cycles: a fresh SA-RL's 1M steps)"""
 
     # the SA regularizer (SA-PPO)
     sa_kappa: float = 0.03
@@ -624,10 +627,18 @@ if __name__ == "__main__":
         torch.manual_seed(args.seed + 1)
         adversaries = [Adversary(obs_dim, args.adv_hidden, args.adv_log_std_init).to(device)
                        for _ in range(args.adv_population)]
-    adv_optimizers = [torch.optim.Adam([  # the policy's and the value's step sizes, as ATLA's two optimizers
-        {"params": [*adversary.actor_mean.parameters(), adversary.actor_logstd], "lr": args.adv_learning_rate},
-        {"params": adversary.critic.parameters(), "lr": args.adv_value_learning_rate}], eps=1e-5, fused=True)
-        for adversary in adversaries]
+    def adversary_optimizer(adversary):  # the policy's and the value's step sizes, as ATLA's two optimizers
+        return torch.optim.Adam([
+            {"params": [*adversary.actor_mean.parameters(), adversary.actor_logstd], "lr": args.adv_learning_rate},
+            {"params": adversary.critic.parameters(), "lr": args.adv_value_learning_rate}], eps=1e-5, fused=True)
+    adv_optimizers = [adversary_optimizer(adversary) for adversary in adversaries]
+
+    def reset_adversaries(cycle):  # --adv-reset-every: fresh weights (seeded by the cycle) and a fresh Adam
+        with torch.random.fork_rng():
+            torch.manual_seed(args.seed + 1 + cycle)
+            for k, adversary in enumerate(adversaries):
+                adversary.load_state_dict(Adversary(obs_dim, args.adv_hidden, args.adv_log_std_init).state_dict())
+                adv_optimizers[k] = adversary_optimizer(adversary)
     adv_generator = torch.Generator(device=device).manual_seed(args.seed + 1)  # the adversary's action noise
     adversary_curve = {"step": [], "return_under_adversary": [], "clean_return": []}  # logged per iteration
     global_step, start_iteration = 0, 1
@@ -703,6 +714,10 @@ if __name__ == "__main__":
         adversary_phase = (iteration - 1) % (args.agent_iterations + args.adversary_iterations) >= args.agent_iterations
         cycle = (iteration - 1) // (args.agent_iterations + args.adversary_iterations)
         training = cycle % args.adv_population  # the adversary this cycle's phase trains: each in turn
+        num_cycles = -(-args.num_iterations // (args.agent_iterations + args.adversary_iterations))
+        if (args.adv_reset_every and cycle > 0 and (num_cycles - cycle) % args.adv_reset_every == 0 and
+                (iteration - 1) % (args.agent_iterations + args.adversary_iterations) == 0):  # at the cycle's start
+            reset_adversaries(cycle)
         eps_scale = min(1.0, (iteration - 1) / (args.eps_warmup * args.num_iterations)) if args.eps_warmup else 1.0
         attack_scale = eps_scale if args.attack_warmup else 1.0  # the regularizer's ramp, or full eps at once (ATLA)
 

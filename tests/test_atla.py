@@ -103,6 +103,7 @@ def test_each_phase_trains_its_own_side_and_resume_restores_the_adversary(tiny_c
     (["--sa-steps", "0"], "--sa-steps must be >= 1"),
     (["--adv-agent-phase-actions", "max"], "adv-agent-phase-actions"),
     (["--adv-population", "0"], "--adv-population must be >= 1"),
+    (["--adv-reset-every", "-1"], "--adv-reset-every must be a finite number >= 0"),
 ])
 def test_bad_adversary_flags_are_refused_in_one_line(flags, message, tmp_path, capsys, monkeypatch):
     monkeypatch.chdir(tmp_path)
@@ -137,6 +138,37 @@ def test_a_population_trains_its_adversaries_in_turn_and_writes_each(tmp_path):
     assert result.returncode == 0, result.stderr
     again = torch.load(tmp_path / "start.pt", weights_only=True)["resume"]["adversaries"]
     assert [any(not torch.equal(a[k], b[k]) for k in a) for a, b in zip(again, states)] == [True, False]
+
+
+def test_adv_reset_every_starts_the_adversaries_afresh_counted_back_from_the_last_cycle(tmp_path):
+    """Two cycles. --adv-reset-every 1 re-initializes the adversary at the second cycle's start: it ends with one
+    phase's Adam steps, not two, and other weights; a run resumed before the reset makes it too; 2 (the whole run)
+    never resets."""
+    flags = [*TINY_FLAGS["trident_atla"][:-6], "--adv-update-epochs", "1", "--accel", "off", "--clean-share", "0",
+             "--total-timesteps", "512"]
+
+    def adversary_after(extra, folder):
+        (tmp_path / folder).mkdir()
+        result = run([*flags, *extra], tmp_path / folder)
+        assert result.returncode == 0, result.stderr
+        (path,) = glob.glob(str(tmp_path / folder / "runs" / "*" / "trident.pt"))
+        saved = torch.load(path, weights_only=True)["resume"]
+        return saved["adversaries"][0], int(saved["adversary_optimizers"][0]["state"][0]["step"]), path
+
+    per_phase = 32  # --adv-num-minibatches 32 x 1 epoch
+    never, never_steps, _ = adversary_after([], "never")
+    reset, reset_steps, _ = adversary_after(["--adv-reset-every", "1"], "reset")
+    whole, whole_steps, _ = adversary_after(["--adv-reset-every", "2"], "whole")
+    assert (never_steps, reset_steps, whole_steps) == (2 * per_phase, per_phase, 2 * per_phase)
+    assert any(not torch.equal(reset[k], never[k]) for k in never)
+    assert all(torch.equal(whole[k], never[k]) for k in never)
+    _, _, half = adversary_after(["--adv-reset-every", "1", "--total-timesteps", "256"], "half")  # cycle 0 alone
+    first = torch.load(half, weights_only=True)
+    torch.save(dict(first, args=dict(first["args"], total_timesteps=512)), tmp_path / "start.pt")
+    result = run(["--resume", str(tmp_path / "start.pt")], tmp_path)
+    assert result.returncode == 0, result.stderr
+    resumed = torch.load(tmp_path / "start.pt", weights_only=True)["resume"]
+    assert int(resumed["adversary_optimizers"][0]["state"][0]["step"]) == per_phase
 
 
 def test_the_adversary_learns_to_lower_the_agents_reward():
