@@ -174,6 +174,9 @@ class Args:
     """the adversary's PPO minibatches (of single steps: it has no memory): 320 Adam steps per 2048, as adversary.py"""
     adv_agent_phase_actions: Literal["mean", "sample"] = "mean"
     """how the adversary acts in the agent's phases: its mean (as eval.py scores it) or a sample (as it trains)"""
+    adv_victim_actions: Literal["sample", "mean"] = "sample"
+    """how the agent acts in the adversary's phases, where it does not learn: a sample (ATLA's) or its mean (as
+    eval.py scores it, and as adversary.py --victim-actions mean trains a fresh adversary)"""
     adv_population: int = 1
     """N co-trained adversaries (1: ATLA's one): each attacked episode of the agent's phases draws one of them, and
     the adversary phases train them in turn, each on every env of its phase; written adversary.pt, adversary_1.pt"""
@@ -767,6 +770,9 @@ if __name__ == "__main__":
                                                  rollout_features[step - 1] if step else first_prev_features,
                                                  learned_mask, adv_actions[step].clamp(-1.0, 1.0),
                                                  args.eps * attack_scale)
+            if adversary_phase and args.adv_victim_actions == "mean":  # the fixed agent acts by its mean
+                with torch.no_grad():
+                    actions[step] = agent.actor_mean(rollout_features[step])
             starts[step] = next_start
 
             # TRY NOT TO MODIFY: execute the game and log data (l.11)

@@ -104,6 +104,7 @@ def test_each_phase_trains_its_own_side_and_resume_restores_the_adversary(tiny_c
     (["--adv-agent-phase-actions", "max"], "adv-agent-phase-actions"),
     (["--adv-population", "0"], "--adv-population must be >= 1"),
     (["--adv-reset-every", "-1"], "--adv-reset-every must be a finite number >= 0"),
+    (["--adv-victim-actions", "max"], "adv-victim-actions"),
 ])
 def test_bad_adversary_flags_are_refused_in_one_line(flags, message, tmp_path, capsys, monkeypatch):
     monkeypatch.chdir(tmp_path)
@@ -169,6 +170,24 @@ def test_adv_reset_every_starts_the_adversaries_afresh_counted_back_from_the_las
     assert result.returncode == 0, result.stderr
     resumed = torch.load(tmp_path / "start.pt", weights_only=True)["resume"]
     assert int(resumed["adversary_optimizers"][0]["state"][0]["step"]) == per_phase
+
+
+def test_adv_victim_actions_mean_changes_only_what_the_adversary_learns_from(tmp_path):
+    """One agent phase, then one adversary phase: with the agent acting by its mean in the adversary's phase the agent
+    ends the same (it does not learn there) and the adversary, trained on other trajectories, does not."""
+    flags = [*TINY_FLAGS["trident_atla"][:-6], "--adv-update-epochs", "1", "--accel", "off", "--clean-share", "0",
+             "--total-timesteps", "256"]
+    ends = {}
+    for mode in ("sample", "mean"):
+        (tmp_path / mode).mkdir()
+        result = run([*flags, "--adv-victim-actions", mode], tmp_path / mode)
+        assert result.returncode == 0, result.stderr
+        (path,) = glob.glob(str(tmp_path / mode / "runs" / "*" / "trident.pt"))
+        ends[mode] = torch.load(path, weights_only=True)
+    agents = [agent_params(ends[mode]) for mode in ("sample", "mean")]
+    assert all(torch.equal(agents[0][k], agents[1][k]) for k in agents[0])
+    adversaries = [ends[mode]["resume"]["adversaries"][0] for mode in ("sample", "mean")]
+    assert any(not torch.equal(adversaries[0][k], adversaries[1][k]) for k in adversaries[0])
 
 
 def test_the_adversary_learns_to_lower_the_agents_reward():
