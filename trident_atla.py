@@ -707,6 +707,7 @@ if __name__ == "__main__":
     env_index = torch.arange(args.num_envs, device=device)
     clean_returns = []
 
+    num_cycles = -(-args.num_iterations // (args.agent_iterations + args.adversary_iterations))  # agent + adversary
     for iteration in range(start_iteration, args.num_iterations + 1):  # Alg. 1 l.2
         if args.anneal_lr:
             frac = 1.0 - (iteration - 1.0) / args.num_iterations
@@ -717,7 +718,6 @@ if __name__ == "__main__":
         adversary_phase = (iteration - 1) % (args.agent_iterations + args.adversary_iterations) >= args.agent_iterations
         cycle = (iteration - 1) // (args.agent_iterations + args.adversary_iterations)
         training = cycle % args.adv_population  # the adversary this cycle's phase trains: each in turn
-        num_cycles = -(-args.num_iterations // (args.agent_iterations + args.adversary_iterations))
         if (args.adv_reset_every and cycle > 0 and (num_cycles - cycle) % args.adv_reset_every == 0 and
                 (iteration - 1) % (args.agent_iterations + args.adversary_iterations) == 0):  # at the cycle's start
             reset_adversaries(cycle)
