@@ -707,7 +707,8 @@ if __name__ == "__main__":
     env_index = torch.arange(args.num_envs, device=device)
     clean_returns = []
 
-    num_cycles = -(-args.num_iterations // (args.agent_iterations + args.adversary_iterations))  # agent + adversary
+    cycle_length = args.agent_iterations + args.adversary_iterations  # one agent phase, then one adversary phase
+    num_cycles = -(-args.num_iterations // cycle_length)
     for iteration in range(start_iteration, args.num_iterations + 1):  # Alg. 1 l.2
         if args.anneal_lr:
             frac = 1.0 - (iteration - 1.0) / args.num_iterations
@@ -715,11 +716,11 @@ if __name__ == "__main__":
         first_prev_features = prev_features
         iteration_start = time.time()
         # ATLA: agent_iterations with the adversary fixed, then adversary_iterations with the agent fixed
-        adversary_phase = (iteration - 1) % (args.agent_iterations + args.adversary_iterations) >= args.agent_iterations
-        cycle = (iteration - 1) // (args.agent_iterations + args.adversary_iterations)
+        adversary_phase = (iteration - 1) % cycle_length >= args.agent_iterations
+        cycle = (iteration - 1) // cycle_length
         training = cycle % args.adv_population  # the adversary this cycle's phase trains: each in turn
         if (args.adv_reset_every and cycle > 0 and (num_cycles - cycle) % args.adv_reset_every == 0 and
-                (iteration - 1) % (args.agent_iterations + args.adversary_iterations) == 0):  # at the cycle's start
+                (iteration - 1) % cycle_length == 0):  # at the cycle's start
             reset_adversaries(cycle)
         eps_scale = min(1.0, (iteration - 1) / (args.eps_warmup * args.num_iterations)) if args.eps_warmup else 1.0
         attack_scale = eps_scale if args.attack_warmup else 1.0  # the regularizer's ramp, or full eps at once (ATLA)
