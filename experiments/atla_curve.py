@@ -6,7 +6,7 @@ of the clean episodes, per iteration (the last 10 episodes of each kind), from t
     python experiments/atla_curve.py A.pt B.pt --table
 
 --table prints the means per million env steps (both phases) of both curves, as docs/robustness.md's tables; a
-million not finished is in parentheses.
+million not finished is in parentheses. --from 10e6 --bin 0.125e6 takes finer bins from a resumed leg's start.
 
 One file: both curves against the run's env steps (both phases). Several (the study's arms, whose phases differ):
 each run's clean-episode curve, smoothed over 50 iterations, against the agent's own steps (its phases' share of
@@ -32,26 +32,38 @@ def read(path):
         sys.exit(f"atla_curve.py: error: {path}: not a trident_atla adversary.pt ({type(e).__name__})")
 
 
-def per_million(steps, x):
-    """The mean of the finite values of x in each million env steps, as text; a million the run did not finish in
-    parentheses (left out below 10 iterations)."""
+def per_bin(steps, x, start=0.0, size=1e6):
+    """The mean of the finite values of x in each bin of `size` env steps from `start`, as text; a bin the run did
+    not finish in parentheses (left out below 10 iterations)."""
     cells = []
-    for m in range(int(np.ceil(steps[-1] / 1e6))):
-        inside = (steps > m * 1e6) & (steps <= (m + 1) * 1e6)
+    for m in range(max(0, int(np.ceil((steps[-1] - start) / size)))):
+        lo, hi = start + m * size, start + (m + 1) * size
+        inside = (steps > lo) & (steps <= hi)
         if inside.sum() < 10:
             break
         mean = f"{np.nanmean(x[inside]):.0f}" if np.isfinite(x[inside]).any() else "-"
-        cells.append(mean if steps[-1] >= (m + 1) * 1e6 else f"({mean})")
+        cells.append(mean if steps[-1] >= hi else f"({mean})")
     return cells
 
 
-def table(runs, labels):
+def per_million(steps, x):
+    """per_bin by the million from 0: docs/robustness.md's tables."""
+    return per_bin(steps, x)
+
+
+def bin_name(lo, hi):
+    """A column's name: 0-1M, or 10.125-10.25M for bins that are not whole millions."""
+    return f"{lo / 1e6:g}-{hi / 1e6:g}M"
+
+
+def table(runs, labels, start=0.0, size=1e6):
     """docs/robustness.md's table of the study's arms: per run, its clean episodes and those under its adversary."""
-    rows = [(label if kind == "clean" else "", kind, per_million(steps, x))
+    rows = [(label if kind == "clean" else "", kind, per_bin(steps, x, start, size))
             for (steps, attacked, clean, _), label in zip(runs, labels)
             for kind, x in (("clean", clean), ("under the co-trained adversary", attacked))]
     width = max(len(cells) for _, _, cells in rows)
-    lines = ["| run | episodes | " + " | ".join(f"{m}-{m + 1}M" for m in range(width)) + " |",
+    lines = ["| run | episodes | " + " | ".join(bin_name(start + m * size, start + (m + 1) * size)
+                                               for m in range(width)) + " |",
              "| --- | --- | " + " | ".join("---" for _ in range(width)) + " |"]
     lines += [f"| {label} | {kind} | " + " | ".join(cells + [""] * (width - len(cells))) + " |"
               for label, kind, cells in rows]
@@ -74,15 +86,19 @@ if __name__ == "__main__":
     parser.add_argument("--labels", nargs="+", help="one per file, for the legend (default: the file names)")
     parser.add_argument("--png", help="draw the curves to this file")
     parser.add_argument("--table", action="store_true", help="print the means per million env steps")
+    parser.add_argument("--from", dest="start", type=float, default=0.0, help="the table starts at this env step")
+    parser.add_argument("--bin", type=float, default=1e6, help="the table's bin, in env steps (default 1e6)")
     args = parser.parse_args()
     if args.labels and len(args.labels) != len(args.adversary):
         sys.exit(f"atla_curve.py: error: --labels: {len(args.labels)} labels for {len(args.adversary)} files")
+    if not (args.start >= 0 and args.bin > 0):
+        sys.exit(f"atla_curve.py: error: --from must be >= 0 and --bin > 0, got {args.start} and {args.bin}")
     if not (args.png or args.table):
         sys.exit("atla_curve.py: error: nothing to do: give --png, --table or both")
     runs = [read(path) for path in args.adversary]
     labels = args.labels or [os.path.basename(os.path.dirname(os.path.abspath(path))) for path in args.adversary]
     if args.table:
-        print(table(runs, labels))
+        print(table(runs, labels, args.start, args.bin))
     if not args.png:
         sys.exit(0)
     import matplotlib

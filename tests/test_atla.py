@@ -336,3 +336,7 @@ def test_the_study_table_averages_each_million_env_steps_and_marks_the_unfinishe
     table = curve["table"]([(steps, values + 1, values, {})], ["arm"]).splitlines()
     assert table[2] == "| arm | clean | 1 | 3 | (5) |"
     assert table[3] == "|  | under the co-trained adversary | 2 | 4 | (6) |"
+    # finer bins from a resumed leg's start: 1.0-1.5M is all 3s, 1.5-2M too, 2-2.5M the unfinished 5s
+    assert curve["per_bin"](steps, values, start=1e6, size=0.5e6) == ["3", "3", "(5)"]
+    fine = curve["table"]([(steps, values + 1, values, {})], ["arm"], start=1e6, size=0.5e6).splitlines()
+    assert fine[0] == "| run | episodes | 1-1.5M | 1.5-2M | 2-2.5M |"
