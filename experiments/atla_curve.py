@@ -46,11 +46,6 @@ def per_bin(steps, x, start=0.0, size=1e6):
     return cells
 
 
-def per_million(steps, x):
-    """per_bin by the million from 0: docs/robustness.md's tables."""
-    return per_bin(steps, x)
-
-
 def bin_name(lo, hi):
     """A column's name: 0-1M, or 10.125-10.25M for bins that are not whole millions."""
     return f"{lo / 1e6:g}-{hi / 1e6:g}M"
@@ -85,14 +80,14 @@ if __name__ == "__main__":
     parser.add_argument("adversary", nargs="+", help="the adversary.pt beside a trident_atla run's trident.pt")
     parser.add_argument("--labels", nargs="+", help="one per file, for the legend (default: the file names)")
     parser.add_argument("--png", help="draw the curves to this file")
-    parser.add_argument("--table", action="store_true", help="print the means per million env steps")
+    parser.add_argument("--table", action="store_true", help="print the means per bin (a million env steps)")
     parser.add_argument("--from", dest="start", type=float, default=0.0, help="the table starts at this env step")
     parser.add_argument("--bin", type=float, default=1e6, help="the table's bin, in env steps (default 1e6)")
     args = parser.parse_args()
     if args.labels and len(args.labels) != len(args.adversary):
         sys.exit(f"atla_curve.py: error: --labels: {len(args.labels)} labels for {len(args.adversary)} files")
-    if not (args.start >= 0 and args.bin > 0):
-        sys.exit(f"atla_curve.py: error: --from must be >= 0 and --bin > 0, got {args.start} and {args.bin}")
+    if not (0 <= args.start < np.inf and 0 < args.bin < np.inf):
+        sys.exit(f"atla_curve.py: error: --from must be finite and >= 0, --bin finite and > 0; got {args.start} and {args.bin}")
     if not (args.png or args.table):
         sys.exit("atla_curve.py: error: nothing to do: give --png, --table or both")
     runs = [read(path) for path in args.adversary]

@@ -331,8 +331,8 @@ def test_the_study_table_averages_each_million_env_steps_and_marks_the_unfinishe
     steps = 2048.0 * np.arange(1, 1201)  # 2.46M env steps: two millions done, the third not
     values = np.where(steps <= 1e6, 1.0, np.where(steps <= 2e6, 3.0, 5.0))
     values[:5] = np.nan  # the first iterations have no finished episode yet
-    assert curve["per_million"](steps, values) == ["1", "3", "(5)"]
-    assert curve["per_million"](steps[:490], values[:490]) == ["1"]  # 2 iterations into the next: left out
+    assert curve["per_bin"](steps, values) == ["1", "3", "(5)"]
+    assert curve["per_bin"](steps[:490], values[:490]) == ["1"]  # 2 iterations into the next: left out
     table = curve["table"]([(steps, values + 1, values, {})], ["arm"]).splitlines()
     assert table[2] == "| arm | clean | 1 | 3 | (5) |"
     assert table[3] == "|  | under the co-trained adversary | 2 | 4 | (6) |"
