@@ -87,7 +87,8 @@ if __name__ == "__main__":
     if args.labels and len(args.labels) != len(args.adversary):
         sys.exit(f"atla_curve.py: error: --labels: {len(args.labels)} labels for {len(args.adversary)} files")
     if not (0 <= args.start < np.inf and 0 < args.bin < np.inf):
-        sys.exit(f"atla_curve.py: error: --from must be finite and >= 0, --bin finite and > 0; got {args.start} and {args.bin}")
+        sys.exit(f"atla_curve.py: error: --from must be finite and >= 0, --bin finite and > 0; "
+                 f"got {args.start} and {args.bin}")
     if not (args.png or args.table):
         sys.exit("atla_curve.py: error: nothing to do: give --png, --table or both")
     runs = [read(path) for path in args.adversary]
