@@ -183,6 +183,10 @@ class Args:
     adv_reset_every: int = 0
     """re-initialize the adversaries (weights and optimizer) every this many cycles, counted back from the last, so
     that the final one has learned in the last cycles alone (0: never, ATLA's; 488 cycles: a fresh SA-RL's 1M steps)"""
+    adv_final_iterations: int = 0
+    """adversary-only iterations after the last agent update, the agent's weights and statistics held, so that
+    adversary.pt ends as a real attack on the final agent (488: a fresh SA-RL's 1M steps; 0: none, ATLA's); their env
+    steps come on top of --total-timesteps"""
 
     # the SA regularizer (SA-PPO)
     sa_kappa: float = 0.03
@@ -418,15 +422,17 @@ def perturb(agent, obs_raw, lstm_state, episode_start, radius, kinds, steps, rng
 
 @torch.no_grad()
 def rollout_step(agent, obs_raw, lstm_state, episode_start, attack_mask, attack_kind, attack_eps, noise_mask, args,
-                 rng, prev_features, learned_mask, learned_direction, learned_eps):
+                 rng, prev_features, learned_mask, learned_direction, learned_eps, update_stats=True):
     """Alg. 1 l.5-10 for every env at once, under the mixture and the learned adversary. attack_mask (B,) bool;
     attack_kind (B,) indices into args.attacks; attack_eps (B,), the mixture's; noise_mask (B,) bool: sensor noise
     on the steps not attacked; learned_mask (B,) bool: the envs the learned adversary attacks instead, by
     learned_direction (B, obs_dim), its hardtanh(a), at learned_eps (a float: --eps, ramped only with --attack-warmup);
-    prev_features (B, d_h): Phi_{t-1}, for the adaptive attack's detector. Returns what the rollout stores, in this
+    prev_features (B, d_h): Phi_{t-1}, for the adaptive attack's detector; update_stats: off in the final adversary
+    phase, which holds the agent as eval.py does. Returns what the rollout stores, in this
     order: seen_norm (B, obs_dim), the normalized observation the agent saw; clean_norm, the normalized clean one
     (the predictor's target); Phi_t (B, d_h); the new LSTM state; a_t (B, act_dim); y_t (B,), attacked or not."""
-    agent.update_obs_rms(obs_raw)  # statistics of clean observations only
+    if update_stats:
+        agent.update_obs_rms(obs_raw)  # statistics of clean observations only
     unit = torch.sqrt(agent.obs_var + 1e-8) if args.attack_space == "normalized" else torch.ones_like(agent.obs_var)
     kinds = [args.attacks[k] if attacked and not learned else "none"
              for k, attacked, learned in zip(attack_kind, attack_mask.tolist(), learned_mask.tolist())]
@@ -709,17 +715,19 @@ if __name__ == "__main__":
 
     cycle_length = args.agent_iterations + args.adversary_iterations  # one agent phase, then one adversary phase
     num_cycles = -(-args.num_iterations // cycle_length)
-    for iteration in range(start_iteration, args.num_iterations + 1):  # Alg. 1 l.2
+    last_iteration = args.num_iterations + args.adv_final_iterations
+    for iteration in range(start_iteration, last_iteration + 1):  # Alg. 1 l.2
         if args.anneal_lr:
-            frac = 1.0 - (iteration - 1.0) / args.num_iterations
+            frac = max(0.0, 1.0 - (iteration - 1.0) / args.num_iterations)
             optimizer.param_groups[0]["lr"] = frac * args.learning_rate
         first_prev_features = prev_features
         iteration_start = time.time()
         # ATLA: agent_iterations with the adversary fixed, then adversary_iterations with the agent fixed
-        adversary_phase = (iteration - 1) % cycle_length >= args.agent_iterations
+        final_phase = iteration > args.num_iterations  # --adv-final-iterations: the adversary alone, the agent held
+        adversary_phase = (iteration - 1) % cycle_length >= args.agent_iterations or final_phase
         cycle = (iteration - 1) // cycle_length
         training = cycle % args.adv_population  # the adversary this cycle's phase trains: each in turn
-        if (args.adv_reset_every and cycle > 0 and (num_cycles - cycle) % args.adv_reset_every == 0 and
+        if (args.adv_reset_every and 0 < cycle < num_cycles and (num_cycles - cycle) % args.adv_reset_every == 0 and
                 (iteration - 1) % cycle_length == 0):  # at the cycle's start
             reset_adversaries(cycle)
         eps_scale = min(1.0, (iteration - 1) / (args.eps_warmup * args.num_iterations)) if args.eps_warmup else 1.0
@@ -770,7 +778,7 @@ if __name__ == "__main__":
                                                  attack_eps, noise_mask, args, attack_rng,
                                                  rollout_features[step - 1] if step else first_prev_features,
                                                  learned_mask, adv_actions[step].clamp(-1.0, 1.0),
-                                                 args.eps * attack_scale)
+                                                 args.eps * attack_scale, not final_phase)
             if adversary_phase and args.adv_victim_actions == "mean":  # the fixed agent acts by its mean
                 with torch.no_grad():
                     actions[step] = agent.actor_mean(rollout_features[step])
@@ -945,12 +953,12 @@ if __name__ == "__main__":
         for key, value in (("step", global_step), ("return_under_adversary", adversary_return),
                            ("clean_return", clean_return)):
             adversary_curve[key].append(float(value))
-        print(f"iter {iteration}/{args.num_iterations} {'adversary' if adversary_phase else 'agent'} step "
+        print(f"iter {iteration}/{last_iteration} {'adversary' if adversary_phase else 'agent'} step "
               f"{global_step} return {recent_return:.1f} clean {clean_return:.1f} under the adversary "
               f"{adversary_return:.1f} eps_scale {eps_scale:.3f} attack_scale {attack_scale:.3f} "
               f"log_std {log_std:.2f} det_acc {det_accuracy:.3f} SPS {sps}", flush=True)
 
-        if args.save_model and (iteration == args.num_iterations or  # the last, and every --checkpoint-every
+        if args.save_model and (iteration == last_iteration or  # the last, and every --checkpoint-every
                                 args.checkpoint_every and iteration % args.checkpoint_every == 0):
             plumbing.save_checkpoint(checkpoint_path, ALGO, agent, args, global_step, iteration,  # atomic
                                      {**plumbing.resume_state(optimizer, envs, attack_rng),  # and the adversaries'

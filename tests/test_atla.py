@@ -105,6 +105,7 @@ def test_each_phase_trains_its_own_side_and_resume_restores_the_adversary(tiny_c
     (["--adv-population", "0"], "--adv-population must be >= 1"),
     (["--adv-reset-every", "-1"], "--adv-reset-every must be a finite number >= 0"),
     (["--adv-victim-actions", "max"], "adv-victim-actions"),
+    (["--adv-final-iterations", "-2"], "--adv-final-iterations must be a finite number >= 0"),
 ])
 def test_bad_adversary_flags_are_refused_in_one_line(flags, message, tmp_path, capsys, monkeypatch):
     monkeypatch.chdir(tmp_path)
@@ -187,6 +188,26 @@ def test_adv_victim_actions_mean_changes_only_what_the_adversary_learns_from(tmp
     agents = [agent_params(ends[mode]) for mode in ("sample", "mean")]
     assert all(torch.equal(agents[0][k], agents[1][k]) for k in agents[0])
     adversaries = [ends[mode]["resume"]["adversaries"][0] for mode in ("sample", "mean")]
+    assert any(not torch.equal(adversaries[0][k], adversaries[1][k]) for k in adversaries[0])
+
+
+def test_the_final_adversary_phase_trains_the_adversary_alone_against_the_agent_held_as_it_ended(tmp_path):
+    """--adv-final-iterations 2 after a run of two cycles: the agent ends bit for bit as the run without them, its
+    observation statistics included (eval.py holds them too), and the adversary goes on learning for 2 more phases."""
+    flags = [*TINY_FLAGS["trident_atla"][:-6], "--adv-update-epochs", "1", "--accel", "off", "--clean-share", "0",
+             "--total-timesteps", "512"]
+    ends = {}
+    for extra in ("0", "2"):
+        (tmp_path / extra).mkdir()
+        result = run([*flags, "--adv-final-iterations", extra], tmp_path / extra)
+        assert result.returncode == 0, result.stderr
+        assert f"iter {4 + int(extra)}/{4 + int(extra)} adversary step {(4 + int(extra)) * 128}" in result.stdout
+        (path,) = glob.glob(str(tmp_path / extra / "runs" / "*" / "trident.pt"))
+        ends[extra] = torch.load(path, weights_only=True)
+    assert all(torch.equal(v, ends["2"]["state_dict"][k]) for k, v in ends["0"]["state_dict"].items())
+    steps = [int(ends[extra]["resume"]["adversary_optimizers"][0]["state"][0]["step"]) for extra in ("0", "2")]
+    assert steps == [2 * 32, 4 * 32]  # 32 minibatches x 1 epoch per adversary phase
+    adversaries = [ends[extra]["resume"]["adversaries"][0] for extra in ("0", "2")]
     assert any(not torch.equal(adversaries[0][k], adversaries[1][k]) for k in adversaries[0])
 
 
