@@ -48,7 +48,7 @@ POSITIVE = ("learning_rate", "max_grad_norm", "clip_coef", "adv_learning_rate", 
             "adv_clip_coef")
 NON_NEGATIVE = ("eps", "ent_coef", "vf_coef", "lambda_d", "pred_coef", "focal_gamma", "kappa", "noise_std", "rs_eps",
                 "rs_lambda", "adversary_iterations", "adv_ent_coef", "sa_kappa", "adv_reset_every",
-                "adv_final_iterations")
+                "adv_final_iterations", "adv_lag")
 UNIT_INTERVAL = ("p_attack", "noise_prob", "gamma", "gae_lambda", "focal_alpha", "adv_share", "eps_warmup",
                  "clean_share")
 

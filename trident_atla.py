@@ -8,6 +8,7 @@
 # sa_kappa * max over the eps ball (SGLD) of sum(((mu(s_hat) - mu(s)) / sigma)^2), along whole TBPTT sequences. The
 # detector labels every perturbed step, the learned adversary's too. The co-trained adversary is written beside
 # the agent as adversary.pt, which eval.py --adversary scores. A copy of trident_mixture.py changed only there.
+import copy
 import math
 import os
 import random
@@ -187,6 +188,9 @@ class Args:
     """adversary-only iterations after the last agent update, the agent's weights and statistics held, so that
     adversary.pt ends as a real attack on the final agent (488: a fresh SA-RL's 1M steps; 0: none, ATLA's); their env
     steps come on top of --total-timesteps"""
+    adv_lag: int = 0
+    """the agent's phases are attacked by the adversaries as they were this many cycles ago (0: as they are, ATLA's),
+    so that each adversary phase trains against an agent that has not yet answered what it learns"""
 
     # the SA regularizer (SA-PPO)
     sa_kappa: float = 0.03
@@ -650,6 +654,9 @@ if __name__ == "__main__":
                 adv_optimizers[k] = adversary_optimizer(adversary)
     adv_generator = torch.Generator(device=device).manual_seed(args.seed + 1)  # the adversary's action noise
     adversary_curve = {"step": [], "return_under_adversary": [], "clean_return": []}  # logged per iteration
+    # --adv-lag: the adversaries' weights at the start of each of the last adv_lag + 1 cycles, oldest first; the
+    # agent's phases are attacked by lagged, a copy holding the oldest
+    snapshots, lagged = [], copy.deepcopy(adversaries) if args.adv_lag else adversaries
     global_step, start_iteration = 0, 1
     if resumed:  # the agent, optimizer, normalizers and random states where the checkpoint left them
         global_step, start_iteration = plumbing.restore_training(args.resume, resumed, agent, optimizer, envs,
@@ -663,6 +670,9 @@ if __name__ == "__main__":
                 adv_optimizer.load_state_dict(optimizer_state)
             adv_generator.set_state(resumed["resume"]["adversary_rng"])
             adversary_curve = resumed["resume"].get("adversary_curve", adversary_curve)
+            snapshots = resumed["resume"].get("adversary_snapshots") or []
+            for held, state in zip(lagged, snapshots[0] if snapshots else []):
+                held.load_state_dict(state)
         except (KeyError, ValueError, TypeError, RuntimeError) as e:
             plumbing.fail(f"--resume {args.resume}: holds no adversary that fits ({type(e).__name__})")
     # The unroll the update runs: Agent.unroll, or accel/'s fused one where it gives the same numbers on this agent
@@ -730,6 +740,11 @@ if __name__ == "__main__":
         if (args.adv_reset_every and 0 < cycle < num_cycles and (num_cycles - cycle) % args.adv_reset_every == 0 and
                 (iteration - 1) % cycle_length == 0):  # at the cycle's start
             reset_adversaries(cycle)
+        if args.adv_lag and (iteration - 1) % cycle_length == 0:  # this cycle's agent phase: the oldest snapshot
+            snapshots = [*snapshots, [{k: v.clone() for k, v in a.state_dict().items()} for a in adversaries]]
+            snapshots = snapshots[-(args.adv_lag + 1):]
+            for held, state in zip(lagged, snapshots[0]):
+                held.load_state_dict(state)
         eps_scale = min(1.0, (iteration - 1) / (args.eps_warmup * args.num_iterations)) if args.eps_warmup else 1.0
         attack_scale = eps_scale if args.attack_warmup else 1.0  # the regularizer's ramp, or full eps at once (ATLA)
 
@@ -762,7 +777,8 @@ if __name__ == "__main__":
             adv_obs[step] = agent.normalize(next_obs)
             with torch.no_grad():  # a ~ N(mu(s), sigma) of each env's adversary, from their own generator; or its mean
                 acting = torch.full_like(episode_adversary, training) if adversary_phase else episode_adversary
-                dists = [adversary.dist(adv_obs[step]) for adversary in adversaries]  # each on every env: (B, obs_dim)
+                dists = [adversary.dist(adv_obs[step]) for adversary in  # each on every env: (B, obs_dim)
+                         (adversaries if adversary_phase else lagged)]
                 adv_dist = Normal(torch.stack([d.mean for d in dists])[acting, env_index],
                                   torch.stack([d.stddev for d in dists])[acting, env_index])
                 adv_actions[step] = adv_dist.mean + adv_dist.stddev * torch.randn(
@@ -964,7 +980,8 @@ if __name__ == "__main__":
                                      {**plumbing.resume_state(optimizer, envs, attack_rng),  # and the adversaries'
                                       "adversaries": [adversary.state_dict() for adversary in adversaries],
                                       "adversary_optimizers": [o.state_dict() for o in adv_optimizers],
-                                      "adversary_rng": adv_generator.get_state(), "adversary_curve": adversary_curve})
+                                      "adversary_rng": adv_generator.get_state(), "adversary_curve": adversary_curve,
+                                      "adversary_snapshots": snapshots})
             for k, adversary in enumerate(adversaries):  # adversary.pt, adversary_1.pt, ...
                 save_adversary(os.path.join(os.path.dirname(checkpoint_path), f"adversary{f'_{k}' if k else ''}.pt"),
                                adversary, args, checkpoint_path, obs_dim, act_dim, global_step, adversary_curve)

@@ -106,6 +106,7 @@ def test_each_phase_trains_its_own_side_and_resume_restores_the_adversary(tiny_c
     (["--adv-reset-every", "-1"], "--adv-reset-every must be a finite number >= 0"),
     (["--adv-victim-actions", "max"], "adv-victim-actions"),
     (["--adv-final-iterations", "-2"], "--adv-final-iterations must be a finite number >= 0"),
+    (["--adv-lag", "-1"], "--adv-lag must be a finite number >= 0"),
 ])
 def test_bad_adversary_flags_are_refused_in_one_line(flags, message, tmp_path, capsys, monkeypatch):
     monkeypatch.chdir(tmp_path)
@@ -209,6 +210,37 @@ def test_the_final_adversary_phase_trains_the_adversary_alone_against_the_agent_
     assert steps == [2 * 32, 4 * 32]  # 32 minibatches x 1 epoch per adversary phase
     adversaries = [ends[extra]["resume"]["adversaries"][0] for extra in ("0", "2")]
     assert any(not torch.equal(adversaries[0][k], adversaries[1][k]) for k in adversaries[0])
+
+
+def test_adv_lag_attacks_the_agents_phases_with_the_adversary_as_it_was_cycles_ago(tmp_path):
+    """Three iterations: agent, adversary, agent. With --adv-lag 1 the second agent phase is attacked by the
+    adversary as it was before it learned, so the agent ends otherwise than at lag 0 while the adversary (which learned
+    once, from the same data) ends the same; the snapshots are saved, and a resumed run goes on with them."""
+    flags = [*TINY_FLAGS["trident_atla"][:-6], "--adv-update-epochs", "1", "--accel", "off", "--clean-share", "0"]
+    with torch.random.fork_rng():  # the adversary's initial weights, as the script draws them (seed 1)
+        torch.manual_seed(2)
+        initial = atla.Adversary(OBS_DIM).state_dict()
+
+    def end(extra, folder):
+        (tmp_path / folder).mkdir()
+        result = run([*flags, *extra], tmp_path / folder)
+        assert result.returncode == 0, result.stderr
+        (path,) = glob.glob(str(tmp_path / folder / "runs" / "*" / "trident.pt"))
+        return torch.load(path, weights_only=True), path
+
+    now, _ = end(["--total-timesteps", "384"], "now")
+    lag, _ = end(["--total-timesteps", "384", "--adv-lag", "1"], "lag")
+    same = lambda a, b: all(torch.equal(a[k], b[k]) for k in a)  # noqa: E731
+    assert same(now["resume"]["adversaries"][0], lag["resume"]["adversaries"][0])
+    assert not same(agent_params(now), agent_params(lag))
+    oldest, newest = (s[0] for s in lag["resume"]["adversary_snapshots"])
+    assert same(oldest, initial) and same(newest, lag["resume"]["adversaries"][0]) and not same(newest, initial)
+    first, path = end(["--total-timesteps", "256", "--adv-lag", "1"], "first")  # agent, adversary; then resumed
+    torch.save(dict(first, args=dict(first["args"], total_timesteps=384)), tmp_path / "start.pt")
+    result = run(["--resume", str(tmp_path / "start.pt")], tmp_path)
+    assert result.returncode == 0, result.stderr
+    resumed = torch.load(tmp_path / "start.pt", weights_only=True)["resume"]["adversary_snapshots"]
+    assert len(resumed) == 2 and same(resumed[0][0], initial)
 
 
 def test_the_adversary_learns_to_lower_the_agents_reward():
