@@ -22,6 +22,15 @@ def run(flags, cwd):
     return run_in_process([sys.executable, script("trident_atla.py"), *flags, "--threads", "1"], cwd)
 
 
+def finished_run(flags, folder):
+    """A run of its own in a new folder, which must succeed: the path of its trident.pt, and what it printed."""
+    folder.mkdir()
+    result = run(flags, folder)
+    assert result.returncode == 0, result.stderr
+    (path,) = glob.glob(str(folder / "runs" / "*" / "trident.pt"))
+    return path, result.stdout
+
+
 def test_with_the_adversary_removed_it_trains_the_mixture_step_for_step(tiny_checkpoints, tmp_path):
     """No learned adversary, no eps warm-up, the mixture's raw eps range: trident_mixture.py's checkpoint, bit for
     bit (the adversary's weights and action noise come from its own random streams)."""
@@ -126,10 +135,7 @@ def test_a_population_trains_its_adversaries_in_turn_and_writes_each(tmp_path):
         initial = [atla.Adversary(OBS_DIM).state_dict() for _ in range(2)]
     moved = []
     for iterations in (2, 4):
-        (tmp_path / str(iterations)).mkdir()
-        result = run([*flags, "--total-timesteps", str(iterations * 128)], tmp_path / str(iterations))
-        assert result.returncode == 0, result.stderr
-        (path,) = glob.glob(str(tmp_path / str(iterations) / "runs" / "*" / "trident.pt"))
+        path, _ = finished_run([*flags, "--total-timesteps", str(iterations * 128)], tmp_path / str(iterations))
         states = torch.load(path, weights_only=True)["resume"]["adversaries"]
         moved.append([any(not torch.equal(s[k], i[k]) for k in i) for s, i in zip(states, initial)])
         for name in ("adversary.pt", "adversary_1.pt"):
@@ -151,10 +157,7 @@ def test_adv_reset_every_starts_the_adversaries_afresh_counted_back_from_the_las
              "--total-timesteps", "512"]
 
     def adversary_after(extra, folder):
-        (tmp_path / folder).mkdir()
-        result = run([*flags, *extra], tmp_path / folder)
-        assert result.returncode == 0, result.stderr
-        (path,) = glob.glob(str(tmp_path / folder / "runs" / "*" / "trident.pt"))
+        path, _ = finished_run([*flags, *extra], tmp_path / folder)
         saved = torch.load(path, weights_only=True)["resume"]
         return saved["adversaries"][0], int(saved["adversary_optimizers"][0]["state"][0]["step"]), path
 
@@ -181,10 +184,7 @@ def test_adv_victim_actions_mean_changes_only_what_the_adversary_learns_from(tmp
              "--total-timesteps", "256"]
     ends = {}
     for mode in ("sample", "mean"):
-        (tmp_path / mode).mkdir()
-        result = run([*flags, "--adv-victim-actions", mode], tmp_path / mode)
-        assert result.returncode == 0, result.stderr
-        (path,) = glob.glob(str(tmp_path / mode / "runs" / "*" / "trident.pt"))
+        path, _ = finished_run([*flags, "--adv-victim-actions", mode], tmp_path / mode)
         ends[mode] = torch.load(path, weights_only=True)
     agents = [agent_params(ends[mode]) for mode in ("sample", "mean")]
     assert all(torch.equal(agents[0][k], agents[1][k]) for k in agents[0])
@@ -199,11 +199,8 @@ def test_the_final_adversary_phase_trains_the_adversary_alone_against_the_agent_
              "--total-timesteps", "512"]
     ends = {}
     for extra in ("0", "2"):
-        (tmp_path / extra).mkdir()
-        result = run([*flags, "--adv-final-iterations", extra], tmp_path / extra)
-        assert result.returncode == 0, result.stderr
-        assert f"iter {4 + int(extra)}/{4 + int(extra)} adversary step {(4 + int(extra)) * 128}" in result.stdout
-        (path,) = glob.glob(str(tmp_path / extra / "runs" / "*" / "trident.pt"))
+        path, printed = finished_run([*flags, "--adv-final-iterations", extra], tmp_path / extra)
+        assert f"iter {4 + int(extra)}/{4 + int(extra)} adversary step {(4 + int(extra)) * 128}" in printed
         ends[extra] = torch.load(path, weights_only=True)
     assert all(torch.equal(v, ends["2"]["state_dict"][k]) for k, v in ends["0"]["state_dict"].items())
     steps = [int(ends[extra]["resume"]["adversary_optimizers"][0]["state"][0]["step"]) for extra in ("0", "2")]
@@ -222,10 +219,7 @@ def test_adv_lag_attacks_the_agents_phases_with_the_adversary_as_it_was_cycles_a
         initial = atla.Adversary(OBS_DIM).state_dict()
 
     def end(extra, folder):
-        (tmp_path / folder).mkdir()
-        result = run([*flags, *extra], tmp_path / folder)
-        assert result.returncode == 0, result.stderr
-        (path,) = glob.glob(str(tmp_path / folder / "runs" / "*" / "trident.pt"))
+        path, _ = finished_run([*flags, *extra], tmp_path / folder)
         return torch.load(path, weights_only=True), path
 
     now, _ = end(["--total-timesteps", "384"], "now")
