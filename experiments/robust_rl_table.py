@@ -258,14 +258,14 @@ def even_row(name, folder=None):
                 checkpoint = torch.load(adversary, weights_only=True)
                 falls = still_falling(checkpoint["curve"], rule_natural)[0]
                 falling += [config] if falls else []
-        cell = {"mean": r["mean"], "se": r["std"] / np.sqrt(r["episodes"]), "adversary": config, "steps": steps,
+        cell = {"mean": r["mean"], "se": standard_error(r), "adversary": config, "steps": steps,
                 "still_falling": falls, "recall": recall(r)}
         cells.setdefault(col, []).append(cell)
     attacks = {col: {**min(found, key=lambda c: c["mean"]), "configs": len(found)} for col, found in cells.items()}
     blind = min((c for c in attacks if c != "sa-rl detector-aware"), key=lambda c: attacks[c]["mean"])
     worst = min(attacks, key=lambda c: attacks[c]["mean"])
     return {"victim": name, "path": entry["path"], "natural": natural["mean"],
-            "natural_se": natural["std"] / np.sqrt(natural["episodes"]), "natural_lowest_episode": natural["worst"],
+            "natural_se": standard_error(natural), "natural_lowest_episode": natural["worst"],
             "episodes": natural["episodes"], "attacks": attacks, "blind_adversaries": blind_count,
             "learned_adversaries": sum(c["configs"] for col, c in attacks.items() if col in ("rs", "sa-rl", "pa-ad",
                                                                                            "sa-rl detector-aware")),
@@ -282,6 +282,12 @@ def even_cost(name, folder):
     evaluation = sum(float(x) for x in re.findall(r"episodes in ([0-9.]+) s", open(log).read())) if os.path.isfile(
         log) else 0.0
     return {"adversaries": training / 60, "evaluation": evaluation / 60}
+
+
+def standard_error(r):
+    """The standard error of an eval row's mean: eval.py's std is the episodes' population one (numpy's), so
+    std / sqrt(n - 1), the sample standard deviation over sqrt(n)."""
+    return r["std"] / np.sqrt(r["episodes"] - 1)
 
 
 def cell(a):

@@ -539,8 +539,8 @@ def test_the_even_table_marks_still_falling_adversaries_and_keeps_the_detector_a
     built = robust_rl_table.even_row("v", str(folder))
     assert built["blind_worst_case"] == 2000.0 and built["blind_worst_attack"] == "sa-rl"
     assert built["worst_case"] == 1500.0 and built["worst_attack"] == "sa-rl detector-aware"
-    assert built["attacks"]["sa-rl"]["se"] == pytest.approx(700.0 / np.sqrt(50)) and built["natural_se"] == \
-        pytest.approx(100.0 / np.sqrt(50))
+    assert built["attacks"]["sa-rl"]["se"] == pytest.approx(700.0 / np.sqrt(49)) and built["natural_se"] == \
+        pytest.approx(100.0 / np.sqrt(49))  # numpy's population std over 50 episodes, so sqrt(n - 1)
     assert built["still_falling"] == ["sa-rl_lr1e-3"] and built["attacks"]["sa-rl"]["still_falling"]
     assert built["blind_adversaries"] == 2 and built["learned_adversaries"] == 3
     # the whole table: the row under its model, the others not run, the picture drawn from the JSON
@@ -549,7 +549,7 @@ def test_the_even_table_marks_still_falling_adversaries_and_keeps_the_detector_a
     monkeypatch.setitem(robust_rl_table.EVEN_MODELS, "TRIDENT (default)", ["v", "absent", "absent"])
     robust_rl_table.even_main()
     markdown = (tmp_path / "table.md").read_text()
-    assert "| TRIDENT (default) | 1 | 6000 ± 14 |" in markdown and "2000 ± 99 (still falling)" in markdown
+    assert "| TRIDENT (default) | 1 | 6000 ± 14 |" in markdown and "2000 ± 100 (still falling)" in markdown
     assert "| TRIDENT (default) | 2 | not run |" in markdown and "**2000** (sa-rl_lr1e-3)" in markdown
     assert (tmp_path / "table.png").stat().st_size > 10000
     os.remove(folder / "adversaries" / "v__pa-ad_lr3e-4.pt")  # an evaluated adversary gone: one line, not a traceback
