@@ -387,3 +387,31 @@ def test_the_study_table_averages_each_million_env_steps_and_marks_the_unfinishe
     assert curve["per_bin"](steps, values, start=1e6, size=0.5e6) == ["3", "3", "(5)"]
     fine = curve["table"]([(steps, values + 1, values, {})], ["arm"], start=1e6, size=0.5e6).splitlines()
     assert fine[0] == "| run | episodes | 1-1.5M | 1.5-2M | 2-2.5M |"
+
+
+def test_train_on_copies_a_run_with_new_flags_and_resume_goes_on_under_them(tiny_checkpoints, tmp_path, capsys):
+    """experiments/train_on.py: the tiny run (4 iterations) copied with a longer budget and --adv-lag 1 resumes
+    from the copy, under those flags, and leaves the source as it was; bad input is one line and exit 2."""
+    import runpy
+
+    train_on = runpy.run_path(script(os.path.join("experiments", "train_on.py")))["main"]
+    source, target = tiny_checkpoints["trident_atla"], tmp_path / "leg" / "trident.pt"
+    train_on([source, str(target), "--set", "total_timesteps=640", "adv_lag=1", "accel=off"])
+    result = run(["--resume", str(target)], tmp_path)
+    assert result.returncode == 0, result.stderr
+    now, before = (torch.load(p, weights_only=True) for p in (target, source))
+    assert now["iteration"] == 5 and before["iteration"] == 4
+    assert now["args"]["adv_lag"] == 1 and before["args"]["adv_lag"] == 0
+    assert len(now["resume"]["adversary_snapshots"]) == 1  # the lag's snapshot of the cycle it began
+    stripped = tmp_path / "stripped.pt"
+    torch.save(dict(before, resume=None), stripped)
+    for argv, message in (([source, str(tmp_path / "a.pt"), "--set", "adv_lag=-1"], "--adv-lag must be"),
+                          ([source, str(tmp_path / "a.pt"), "--set", "adv_lagg=1"], "not one of trident_atla.py"),
+                          ([source, str(tmp_path / "a.pt"), "--set", "adv_lag=0.5"], "not a value of that flag"),
+                          ([str(stripped), str(tmp_path / "a.pt")], "holds no resume state"),
+                          ([source, str(target)], "exists already")):
+        with pytest.raises(SystemExit) as e:
+            train_on(argv)
+        err = capsys.readouterr().err
+        assert e.value.code == 2 and message in err and len(err.strip().splitlines()) == 1
+        assert not (tmp_path / "a.pt").exists()
