@@ -13,6 +13,7 @@ import ast
 import importlib
 import os
 import sys
+import typing
 
 import torch
 
@@ -66,6 +67,11 @@ def main(argv=None):
             plumbing.fail(f"--set {item}: not one of {algo}.py's flags (FLAG=VALUE, by its Args name)")
         flags[key] = parse_value(key, text, flags[key])
     script = importlib.import_module(algo)
+    types = typing.get_type_hints(script.Args)
+    for key in (item.partition("=")[0] for item in args.set):  # a choice flag takes one of its choices
+        choices = typing.get_args(types[key]) if typing.get_origin(types[key]) is typing.Literal else ()
+        if choices and flags[key] not in choices:
+            plumbing.fail(f"--set {key}={flags[key]}: not one of {', '.join(map(str, choices))}")
     getattr(script, "check_args", plumbing.check_args)(script.Args(**flags))  # one line and exit 2 if out of range
     flags["resume"] = args.target
     os.makedirs(os.path.dirname(os.path.abspath(args.target)), exist_ok=True)

@@ -408,6 +408,7 @@ def test_train_on_copies_a_run_with_new_flags_and_resume_goes_on_under_them(tiny
     for argv, message in (([source, str(tmp_path / "a.pt"), "--set", "adv_lag=-1"], "--adv-lag must be"),
                           ([source, str(tmp_path / "a.pt"), "--set", "adv_lagg=1"], "not one of trident_atla.py"),
                           ([source, str(tmp_path / "a.pt"), "--set", "adv_lag=0.5"], "not a value of that flag"),
+                          ([source, str(tmp_path / "a.pt"), "--set", "attack_space=pixels"], "not one of raw"),
                           ([str(stripped), str(tmp_path / "a.pt")], "holds no resume state"),
                           ([source, str(target)], "exists already")):
         with pytest.raises(SystemExit) as e:
