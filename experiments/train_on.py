@@ -60,24 +60,23 @@ def main(argv=None):
         plumbing.fail(f"{args.source}: not a checkpoint of one of this project's TRIDENT training scripts")
     if not checkpoint.get("resume"):
         plumbing.fail(f"{args.source}: holds no resume state (a stripped checkpoint: train on from the run's own)")
-    flags = dict(checkpoint["args"])
+    before, changes = checkpoint["args"], {}
     for item in args.set:
         key, sep, text = item.partition("=")
-        if not sep or key not in flags:
+        if not sep or key not in before:
             plumbing.fail(f"--set {item}: not one of {algo}.py's flags (FLAG=VALUE, by its Args name)")
-        flags[key] = parse_value(key, text, flags[key])
+        changes[key] = parse_value(key, text, before[key])
     script = importlib.import_module(algo)
     types = typing.get_type_hints(script.Args)
-    for key in (item.partition("=")[0] for item in args.set):  # a choice flag takes one of its choices
+    for key, value in changes.items():  # a choice flag takes one of its choices
         choices = typing.get_args(types[key]) if typing.get_origin(types[key]) is typing.Literal else ()
-        if choices and flags[key] not in choices:
-            plumbing.fail(f"--set {key}={flags[key]}: not one of {', '.join(map(str, choices))}")
+        if choices and value not in choices:
+            plumbing.fail(f"--set {key}={value}: not one of {', '.join(map(str, choices))}")
+    flags = {**before, **changes}
     getattr(script, "check_args", plumbing.check_args)(script.Args(**flags))  # one line and exit 2 if out of range
-    flags["resume"] = args.target
     os.makedirs(os.path.dirname(os.path.abspath(args.target)), exist_ok=True)
-    plumbing.atomic_save({**checkpoint, "args": flags}, args.target)
-    changed = ", ".join(f"{key} {checkpoint['args'][key]!r} -> {flags[key]!r}" for key in
-                        dict.fromkeys(item.partition("=")[0] for item in args.set))
+    plumbing.atomic_save({**checkpoint, "args": {**flags, "resume": args.target}}, args.target)
+    changed = ", ".join(f"{key} {before[key]!r} -> {value!r}" for key, value in changes.items())
     print(f"wrote {args.target} (step {checkpoint.get('global_step')}; {changed}): "
           f"python {algo}.py --resume {args.target}")
 
