@@ -10,7 +10,6 @@ import glob
 import json
 import os
 import re
-import textwrap
 
 import numpy as np
 import torch
@@ -191,25 +190,25 @@ def figure(table_json, png, grid="the reduced grid"):
     with open(table_json) as f:
         models = {m: [r for r in rows if r is not None] for m, rows in json.load(f)["models"].items()}
     models = {m: rows for m, rows in models.items() if rows}  # the measured ones
-    fig, ax = plt.subplots(figsize=(max(9, 0.75 * len(models)), 4))
+    # one line per model, top to bottom in the table's order: the long names stay legible
+    fig, ax = plt.subplots(figsize=(10, 1.2 + 0.42 * max(len(models), 4)))
     for i, (model, rows) in enumerate(models.items()):
         for j, (values, color, label) in enumerate(((
                 [r["natural"] for r in rows], "tab:green", "natural"),
                 ([blind_worst_case(r) for r in rows], "tab:red", "blind worst case"))):
-            x = i + (j - 0.5) * 0.3
+            y = i + (j - 0.5) * 0.36
             if values:
-                ax.bar(x, float(np.median(values)), width=0.28, color=color, alpha=0.35,
-                       label=label if i == 0 else None)
-                ax.scatter([x] * len(values), values, color=color, s=14, zorder=3)
-    ax.set_xticks(range(len(models)))
-    ax.set_xticklabels([textwrap.fill(m.replace(", released (v2-trained), measured here", " (released)"), 20)
-                        for m in models], fontsize=7)
-    ax.set_xlim(-0.6, max(len(models), 6) - 0.4)
-    ax.axhline(0, color="black", lw=0.5)
-    ax.set_ylabel("return, 50 episodes (median bar, seeds as points)", fontsize=8)
+                ax.barh(y, float(np.median(values)), height=0.34, color=color, alpha=0.35,
+                        label=label if i == 0 else None)
+                ax.scatter(values, [y] * len(values), color=color, s=14, zorder=3)
+    ax.set_yticks(range(len(models)))
+    ax.set_yticklabels([m.replace(", released (v2-trained), measured here", " (released)") for m in models],
+                       fontsize=7)
+    ax.set_ylim(max(len(models), 4) - 0.4, -0.6)  # the first model on top
+    ax.axvline(0, color="black", lw=0.5)
+    ax.set_xlabel("return, 50 episodes (median bar, seeds as points)", fontsize=8)
     ax.set_title(f"HalfCheetah-v5, the robust-RL protocol (eps 0.15 normalized, every step), {grid}", fontsize=9)
-    ax.set_ylim(top=ax.get_ylim()[1] * 1.12)
-    ax.legend(fontsize=8, ncol=2, loc="upper center")
+    ax.legend(fontsize=8, loc="upper left", bbox_to_anchor=(1.0, 1.0))  # outside: no bar hidden
     fig.tight_layout()
     fig.savefig(png, dpi=110)
 
