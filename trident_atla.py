@@ -140,7 +140,7 @@ class Args:
     """adaptive: weight of the detector penalty, maximise -V - kappa * max(0, logit), as eval.py's"""
 
     # the learned adversary (ATLA; the defaults are config_halfcheetah_atla_lstm_sappo.json's but its policy's lr and
-    # entropy, which are adversary.py's strongest measured SA-RL configuration: docs/robustness.md)
+    # entropy, which are adversary.py's strongest measured SA-RL configuration: docs/atla.md)
     clean_share: float = 0.2
     """probability that an episode of the agent's phases is not attacked at all: the detector's clean steps"""
     adv_share: float = 1.0
@@ -156,7 +156,7 @@ class Args:
     ramp is the regularizer's alone: its adversary attacks at full eps from the first iteration)"""
     attack_warmup: bool = False
     """if toggled, the learned adversary's and the mixture's eps follow the same ramp (this script's earlier default;
-    docs/robustness.md compares the two)"""
+    docs/atla.md compares the two)"""
     adv_hidden: int = 64
     """width of the adversary's two tanh layers (policy and value), as SB3's MlpPolicy and adversary.py"""
     adv_log_std_init: float = 0.0

@@ -5,7 +5,7 @@ of the clean episodes, per iteration (the last 10 episodes of each kind), from t
     python experiments/atla_curve.py A.pt B.pt --labels "defaults" "--sa-kappa 0" --png docs/study.png
     python experiments/atla_curve.py A.pt B.pt --table
 
---table prints the means per million env steps (both phases) of both curves, as docs/robustness.md's tables; a
+--table prints the means per million env steps (both phases) of both curves, as docs/atla.md's tables; a
 million not finished is in parentheses. --from 10e6 --bin 0.125e6 takes finer bins from a resumed leg's start.
 
 One file: both curves against the run's env steps (both phases). Several (the study's arms, whose phases differ):
@@ -52,7 +52,7 @@ def bin_name(lo, hi):
 
 
 def table(runs, labels, start=0.0, size=1e6):
-    """docs/robustness.md's table of the study's arms: per run, its clean episodes and those under its adversary."""
+    """docs/atla.md's table of the study's arms: per run, its clean episodes and those under its adversary."""
     rows = [(label if kind == "clean" else "", kind, per_bin(steps, x, start, size))
             for (steps, attacked, clean, _), label in zip(runs, labels)
             for kind, x in (("clean", clean), ("under the co-trained adversary", attacked))]

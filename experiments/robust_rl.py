@@ -7,7 +7,7 @@ table.
     python experiments/robust_rl.py eval results/checkpoints/sb3_baseline_seed1_1M.pt ... [--grid even]
     python experiments/robust_rl.py table
 
-Two grids. `even` is the same list of configurations for every victim (docs/robustness.md, "The grid"), in
+Two grids. `even` is the same list of configurations for every victim (docs/robustness.md, "The grids"), in
 results/robust_rl/even/; `reduced` is the smaller one the committed table was measured with, in results/robust_rl/.
 train writes <folder>/adversaries/<victim>__<config>.{pt,png} (the checkpoint stripped of its resume state) and one
 <victim>__<group>.log per group; a group whose adversaries are all there is skipped, and a group stopped part way

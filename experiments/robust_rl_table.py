@@ -302,7 +302,7 @@ def even_main():
              "HalfCheetah-v5, eps 0.15 in each victim's running-normalized units, every step attacked, the victim's "
              "mean action, the same 50 episodes for every row (`eval.py --protocol robust-rl`). Every victim gets "
              "the same grid of learned adversaries (`experiments/robust_rl.py --grid even`; docs/robustness.md, "
-             "\"The grid\"): 23 blind ones (16 SA-RL, 4 PA-AD, 3 RS) and, for a victim with a detector, 16 "
+             "\"The grids\"): 23 blind ones (16 SA-RL, 4 PA-AD, 3 RS) and, for a victim with a detector, 16 "
              "detector-aware SA-RL (kappa 3). A learned column is the lowest mean over its adversaries; each cell is "
              "mean ± standard error over the 50 episodes; \"still falling\": that adversary's victim return still "
              "fell by more than 5% of the natural return over its last 10% of steps, after the convergence rule's "

@@ -5,7 +5,7 @@ for the script's --resume to go on from (a resumed run takes the checkpoint's ow
         --set total_timesteps=11000000 adv_reset_every=245 adv_lag=25 threads=1
     python trident_atla.py --resume runs/seed3_lag/trident.pt
 
-The legs of docs/robustness.md went on from their finished 10M runs by this edit, then made by hand. The weights,
+The legs of docs/atla.md went on from their finished 10M runs by this edit, then made by hand. The weights,
 optimizer, normalizers, random states and iteration are copied as they are; the new flags are checked as the script
 checks its own."""
 import argparse
