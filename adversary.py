@@ -109,7 +109,7 @@ class Args:
     init: Optional[str] = None
     """sa-rl, pa-ad: an adversary.pt of the same kind and shape (adversary.py's, or the one trident_atla.py co-trains)
     whose policy and value weights start every member, in place of a fresh initialization; Adam and the reward
-    scale start fresh (how far a co-trained adversary is from a fresh one's strength: docs/robustness.md)"""
+    scale start fresh (how far a co-trained adversary is from a fresh one's strength: docs/atla.md)"""
     resume: Optional[str] = None
     """any adversary.pt of a run to go on from: the whole run resumes (its flags, each member's weights, optimizer,
     reward scale and generator); a resumed run starts new episodes; other flags are ignored, but a larger
