@@ -468,6 +468,7 @@ def train_ppo(args, members, paths, victim, info, threshold, run_dir, resumed):
     logprobs_b, rewards_b, starts_b, values_b = torch.zeros((4, K, T, n))
     num_updates, first = math.ceil(args.total_timesteps / batch), global_step // batch + 1  # as SB3's
     started = time.time()
+    print(f"segment from step {global_step}: {K} adversaries", flush=True)  # its cost: robust_rl_table.py
 
     def write(step):
         """The run's state first, in one file (a crash between the members' files cannot leave the run out of step),
@@ -552,7 +553,9 @@ def train_ppo(args, members, paths, victim, info, threshold, run_dir, resumed):
         writer.add_scalar("charts/SPS", int(K * (global_step - (first - 1) * batch) / (time.time() - started)),
                           global_step)
         if args.checkpoint_every and global_step % args.checkpoint_every < batch:
-            write(global_step)
+            write(global_step)  # then its seconds, which a stop before the closing line would otherwise lose
+            print(f"checkpoint at step {global_step}: {K * (global_step - (first - 1) * batch)} steps in "
+                  f"{time.time() - started:.1f} s so far", flush=True)
     write(global_step)
     envs.close()
     writer.close()

@@ -273,10 +273,28 @@ def even_row(name, folder=None):
             "calibrated_threshold": entry["calibrated_threshold"], "minutes": even_cost(name, folder)}
 
 
+def training_seconds(log):
+    """One group log's training seconds, over its run segments (one per adversary.py process): a segment's closing
+    line ("... steps in X s: SPS"), or, for one a stop cut before it closed, its last checkpoint line ("... in X s so
+    far"; the steps it ran past that checkpoint, which the resumed run redoes, are not counted), and any line written
+    for a cut segment after the fact ("cut by a stop after X s", from that segment's tensorboard event times)."""
+    total = pending = 0.0
+    for line in log.splitlines():
+        if closing := re.search(r"steps in ([0-9.]+) s: SPS", line):
+            total, pending = total + float(closing[1]), 0.0
+        elif so_far := re.search(r"steps in ([0-9.]+) s so far", line):
+            pending = float(so_far[1])
+        elif line.startswith("segment from step"):  # a new process: the one before it closed or was cut
+            total, pending = total + pending, 0.0
+        elif recovered := re.search(r"cut by a stop after ([0-9.]+) s", line):
+            total += float(recovered[1])
+    return total + pending
+
+
 def even_cost(name, folder):
-    """Minutes here: the adversaries' training (each group's log: every run segment's seconds) and the evaluation."""
-    training = sum(float(x) for log in glob.glob(os.path.join(folder, "adversaries", f"{name}__*.log"))
-                   for x in re.findall(r"steps in ([0-9.]+) s", open(log).read()))
+    """Minutes here: the adversaries' training (each group's log, training_seconds) and the evaluation."""
+    training = sum(training_seconds(open(log).read())
+                   for log in glob.glob(os.path.join(folder, "adversaries", f"{name}__*.log")))
     log = os.path.join(folder, f"{name}.log")
     evaluation = sum(float(x) for x in re.findall(r"episodes in ([0-9.]+) s", open(log).read())) if os.path.isfile(
         log) else 0.0

@@ -2,6 +2,7 @@
 import glob
 import json
 import os
+import re
 import shutil
 import signal
 import subprocess
@@ -416,7 +417,9 @@ def test_an_adversary_run_killed_part_way_resumes_and_finishes(tiny_checkpoints,
     command = [sys.executable, script("adversary.py"), "--victim", tiny_checkpoints["trident_ppo_lstm"], *TINY,
                "--total-timesteps", str(total), "--checkpoint-every", str(interval), "--calibration-episodes", "0",
                "--learning-rate", "3e-4", "1e-3"]
-    proc = subprocess.Popen(command, cwd=tmp_path, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
+    killed_log = tmp_path / "killed.log"
+    with open(killed_log, "w") as log:
+        proc = subprocess.Popen(command, cwd=tmp_path, stdout=log, stderr=subprocess.DEVNULL)
     deadline = time.time() + 300
 
     def saved_step(path):
@@ -445,6 +448,30 @@ def test_an_adversary_run_killed_part_way_resumes_and_finishes(tiny_checkpoints,
         steps = checkpoint["curve"]["step"]
         assert steps == sorted(steps) and steps[-1] == total and killed_at in steps  # the curve goes on from the kill
         assert len(steps) == len(set(steps)) == total // 128
+    # the cost: the killed segment's seconds up to its last checkpoint line count, beside the resumed one's
+    sys.path.insert(0, os.path.join(os.path.dirname(script("eval.py")), "experiments"))
+    import robust_rl_table
+
+    so_far = [float(x) for x in re.findall(r"steps in ([0-9.]+) s so far", killed_log.read_text())]
+    closing = [float(x) for x in re.findall(r"steps in ([0-9.]+) s: SPS", resumed.stdout)]
+    assert so_far and len(closing) == 1 and "segment from step" in resumed.stdout
+    assert so_far[-1] > 0 and robust_rl_table.training_seconds(killed_log.read_text() + resumed.stdout) == \
+        pytest.approx(so_far[-1] + closing[0])
+
+
+def test_a_group_logs_cost_counts_closed_cut_and_recovered_segments_once_each():
+    sys.path.insert(0, os.path.join(os.path.dirname(script("eval.py")), "experiments"))
+    import robust_rl_table
+
+    old_format = "a: step 1000 victim return 5.0\n24 adversaries, 24000 steps in 100.0 s: SPS 240\n"
+    cut = "segment from step 0: 2 adversaries\ncheckpoint at step 512: 1024 steps in 7.0 s so far\n" \
+          "checkpoint at step 1024: 2048 steps in 15.0 s so far\n"
+    closed = "segment from step 1024: 2 adversaries\ncheckpoint at step 1536: 1024 steps in 6.0 s so far\n" \
+             "2 adversaries, 2048 steps in 13.0 s: SPS 157\n"
+    recovered = "segment cut by a stop after 40.0 s at step 900 (recovered from its tensorboard event times)\n"
+    assert robust_rl_table.training_seconds(old_format) == 100.0
+    assert robust_rl_table.training_seconds(cut + closed) == 15.0 + 13.0  # not 7, not 6
+    assert robust_rl_table.training_seconds(old_format + recovered + cut + closed + cut) == 100 + 40 + 28 + 15
 
 
 def test_the_grid_gives_the_detector_aware_adversaries_only_to_victims_with_a_detector(tiny_checkpoints):
