@@ -10,6 +10,7 @@ optimizer, normalizers, random states and iteration are copied as they are; the 
 checks its own."""
 import argparse
 import ast
+import dataclasses
 import importlib
 import os
 import sys
@@ -60,13 +61,15 @@ def main(argv=None):
         plumbing.fail(f"{args.source}: not a checkpoint of one of this project's TRIDENT training scripts")
     if not checkpoint.get("resume"):
         plumbing.fail(f"{args.source}: holds no resume state (a stripped checkpoint: train on from the run's own)")
-    before, changes = checkpoint["args"], {}
+    script = importlib.import_module(algo)
+    # a flag added to the script after the run was saved is not in its args: its resume takes the default
+    defaults = {f.name: f.default for f in dataclasses.fields(script.Args) if f.default is not dataclasses.MISSING}
+    before, changes = {**defaults, **checkpoint["args"]}, {}
     for item in args.set:
         key, sep, text = item.partition("=")
         if not sep or key not in before:
             plumbing.fail(f"--set {item}: not one of {algo}.py's flags (FLAG=VALUE, by its Args name)")
         changes[key] = parse_value(key, text, before[key])
-    script = importlib.import_module(algo)
     types = typing.get_type_hints(script.Args)
     for key, value in changes.items():  # a choice flag takes one of its choices
         choices = typing.get_args(types[key]) if typing.get_origin(types[key]) is typing.Literal else ()

@@ -403,6 +403,10 @@ def test_train_on_copies_a_run_with_new_flags_and_resume_goes_on_under_them(tiny
     assert now["iteration"] == 5 and before["iteration"] == 4
     assert now["args"]["adv_lag"] == 1 and before["args"]["adv_lag"] == 0
     assert len(now["resume"]["adversary_snapshots"]) == 1  # the lag's snapshot of the cycle it began
+    older = tmp_path / "older.pt"  # saved before --adv-lag existed: its args lack the flag, which still takes a value
+    torch.save(dict(before, args={k: v for k, v in before["args"].items() if k != "adv_lag"}), older)
+    train_on([str(older), str(tmp_path / "older_leg.pt"), "--set", "adv_lag=2"])
+    assert torch.load(tmp_path / "older_leg.pt", weights_only=True)["args"]["adv_lag"] == 2
     stripped = tmp_path / "stripped.pt"
     torch.save(dict(before, resume=None), stripped)
     for argv, message in (([source, str(tmp_path / "a.pt"), "--set", "adv_lag=-1"], "--adv-lag must be"),
