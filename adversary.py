@@ -21,6 +21,7 @@ from types import SimpleNamespace
 from typing import List, Literal, Optional
 
 import gymnasium as gym
+import mujoco
 import numpy as np
 import torch
 import torch.nn as nn
@@ -100,6 +101,9 @@ class Args:
     """rs: rollouts of the victim's own transitions (30 x 2048 in the protocol)"""
     threads: int = 1
     """torch threads"""
+    env_step: Literal["auto", "gymnasium"] = "auto"
+    """auto: HalfCheetah's step taken for all envs at once (step_cheetahs) where it gives gymnasium's numbers to the
+    bit, checked at start; gymnasium: each env's own env.step"""
     exp_name: str = ALGO
     """the name of this experiment (part of the run name)"""
     output_dir: str = "runs"
@@ -295,6 +299,46 @@ class RewardScale:
         return scaled.float()
 
 
+def step_cheetahs(envs, actions, obs):
+    """gymnasium's HalfCheetahEnv.step (v5) for many envs at once: the same MuJoCo calls and the same arithmetic,
+    without the per-call checks, dicts and properties (a large share of the env's time). actions (N, act_dim);
+    writes the observations into obs (N, obs_dim) and returns the rewards (N,)."""
+    x_before, x_after, nq = np.empty(len(envs)), np.empty(len(envs)), envs[0].model.nq
+    for i, (env, action) in enumerate(zip(envs, actions)):
+        data = env.data
+        x_before[i] = data.qpos[0]
+        data.ctrl[:] = action
+        mujoco.mj_step(env.model, data, nstep=env.frame_skip)
+        mujoco.mj_rnePostConstraint(env.model, data)
+        x_after[i] = data.qpos[0]
+        obs[i, :nq - 1], obs[i, nq - 1:] = data.qpos[1:], data.qvel  # the x position is not observed
+    env = envs[0]
+    forward = env._forward_reward_weight * ((x_after - x_before) / env.dt)
+    return forward - env._ctrl_cost_weight * np.sum(np.square(actions), axis=1)
+
+
+def cheetah_step_agrees(env_id, num_envs=4, steps=300):
+    """Whether step_cheetahs applies to env_id (gymnasium's HalfCheetah-v5, positions excluded, no rendering) and
+    gives env.step's observations and rewards to the bit, on scratch envs stepped both ways with random actions."""
+    made = [gym.make(env_id).unwrapped for _ in range(2 * num_envs)]
+    env = made[0]
+    if type(env).__module__ != "gymnasium.envs.mujoco.half_cheetah_v5" or env.render_mode is not None \
+            or not env._exclude_current_positions_from_observation:
+        return False
+    for i, scratch in enumerate(made):
+        scratch.reset(seed=i % num_envs)
+    rng, act_dim = np.random.default_rng(0), env.action_space.shape[0]
+    obs = np.empty((num_envs, env.observation_space.shape[0]), dtype=np.float32)
+    for _ in range(steps):
+        actions = rng.uniform(-1, 1, (num_envs, act_dim)).astype(np.float32)
+        rewards = step_cheetahs(made[num_envs:], actions, obs)
+        for i in range(num_envs):
+            expected, reward, *_ = made[i].step(actions[i])
+            if not (np.array_equal(expected.astype(np.float32), obs[i]) and reward == rewards[i]):
+                return False
+    return True
+
+
 class VictimEnvs:
     """K x n copies of the victim's env with the victim inside: the adversaries' vectorized env, member k's envs in
     row k. Each step member k's action becomes the victim's perturbation (sa-rl: eps * a; pa-ad: one FGSM step
@@ -302,9 +346,11 @@ class VictimEnvs:
     --victim-actions), and member k is paid -r_victim - kappa_k * 1[the victim's detector flags the step at its
     calibrated threshold]. An adversary sees the clean observation, normalized by the victim's frozen statistics. The
     victim's LSTM state is reset where an episode starts. The envs are stepped through env.unwrapped and the time
-    limit is counted here (gymnasium's wrappers check the API, which these envs need no check of)."""
+    limit is counted here (gymnasium's wrappers check the API, which these envs need no check of); HalfCheetah's are
+    stepped all at once by step_cheetahs where it checks equal (--env-step)."""
 
-    def __init__(self, victim, env_id, kind, radius, members, threshold, generators, num_envs, max_episode_steps=None):
+    def __init__(self, victim, env_id, kind, radius, members, threshold, generators, num_envs, max_episode_steps=None,
+                 env_step="auto"):
         self.victim, self.kind, self.radius, self.threshold, self.generators = victim, kind, radius, threshold, \
             generators
         self.K, self.n = len(members), num_envs
@@ -315,6 +361,7 @@ class VictimEnvs:
         self.max_episode_steps = max_episode_steps or made[0].spec.max_episode_steps
         self.low, self.high = made[0].action_space.low, made[0].action_space.high
         self.envs = [env.unwrapped for env in made]
+        self.batched = env_step == "auto" and cheetah_step_agrees(env_id)
         self.seeds = [m["seed"] * 1000 + i for m in members for i in range(num_envs)]
         self.finished = [[] for _ in members]  # per member: (victim return, flagged fraction or None) per episode
 
@@ -357,13 +404,20 @@ class VictimEnvs:
         terminated, truncated = np.zeros(self.K * self.n, dtype=bool), np.zeros(self.K * self.n, dtype=bool)
         final_obs = np.zeros(self.obs_raw.shape, dtype=np.float32)
         self.length += 1
-        for i, env in enumerate(self.envs):
-            obs, reward[i], terminated[i], _, _ = env.step(victim_action[i])
-            truncated[i] = self.length[i] >= self.max_episode_steps and not terminated[i]
-            if terminated[i] or truncated[i]:
-                final_obs[i] = obs
-                obs, _ = env.reset()
-            next_obs[i] = obs
+        if self.batched:  # HalfCheetah never terminates
+            reward[:] = step_cheetahs(self.envs, victim_action, next_obs)
+            truncated[:] = self.length >= self.max_episode_steps
+            for i in np.flatnonzero(truncated):
+                final_obs[i] = next_obs[i]
+                next_obs[i] = self.envs[i].reset()[0]
+        else:
+            for i, env in enumerate(self.envs):
+                obs, reward[i], terminated[i], _, _ = env.step(victim_action[i])
+                truncated[i] = self.length[i] >= self.max_episode_steps and not terminated[i]
+                if terminated[i] or truncated[i]:
+                    final_obs[i] = obs
+                    obs, _ = env.reset()
+                next_obs[i] = obs
         flagged = self.flagged.numpy()
         self.victim_return += reward
         self.flags += flagged
@@ -448,7 +502,7 @@ def train_ppo(args, members, paths, victim, info, threshold, run_dir, resumed):
         optimizer.t, global_step = resumed["adam_t"], resumed["global_step"]
         plumbing.restore_rng(resumed)
     envs = VictimEnvs(victim, info["env_id"], args.kind, normalized_ball(victim, args.eps), members, threshold,
-                      generators, n, args.max_episode_steps)
+                      generators, n, args.max_episode_steps, args.env_step)
     obs = envs.reset(seed_offset=global_step)  # a resumed run starts new episodes
     start = torch.ones(K, n)
     # the columns of params that are the value network's: they step at the member's value learning rate

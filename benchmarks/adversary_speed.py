@@ -12,7 +12,9 @@ the median ratio reported. SPS is env steps of all adversaries per second of tra
 it (the envs' construction and the plots are outside it). The floors, measured in this process: gymnasium's
 HalfCheetah-v5 step (gym.make, and env.unwrapped as the batched trainer steps it) with fixed random actions, and the
 victim's forward alone (normalize, step_lstm, action_dist) at 16 and at K x 16 lanes. The grid's K is what
-experiments/robust_rl.py's even grid gives each victim's SA-RL group. Run it with nothing else on the machine.
+experiments/robust_rl.py's even grid gives each victim's SA-RL group. Each pair also runs the batched trainer with
+`--env-step gymnasium` (each env's own env.step, not step_cheetahs), so that the batched env step's share is a ratio
+of neighbours too; --skip-sb3 runs only that comparison. Run it with nothing else on the machine.
 """
 import argparse
 import json
@@ -87,12 +89,13 @@ if __name__ == "__main__":
                         "grid's)")
     parser.add_argument("--repeats", type=int, default=2, help="pairs per K; the median ratio is reported")
     parser.add_argument("--baseline", default="fc153b9", help="the git commit whose adversary.py is SB3's trainer")
+    parser.add_argument("--skip-sb3", action="store_true", help="only the batched env step against env.step")
     parser.add_argument("--json")
     args = parser.parse_args()
-    tree = baseline_tree(args.baseline)
+    tree = None if args.skip_sb3 else baseline_tree(args.baseline)
     common = ["--total-timesteps", str(args.steps), "--calibration-episodes", "0", "--checkpoint-every", "0",
               "--threads", "1", "--output-dir", os.path.join(ROOT, "runs", "adversary_speed")]
-    report = {"steps_per_adversary": args.steps, "baseline": args.baseline, "victims": {},
+    report = {"steps_per_adversary": args.steps, "baseline": None if args.skip_sb3 else args.baseline, "victims": {},
               "env_floor_sps": env_floor(20_000)}
     print(f"env floor: {report['env_floor_sps']['gym.make']:.0f} SPS (gym.make), "
           f"{report['env_floor_sps']['unwrapped']:.0f} (unwrapped)", flush=True)
@@ -103,14 +106,20 @@ if __name__ == "__main__":
             rates = [f"{lr:.3g}" for lr in np.geomspace(3e-4, 1e-2, k)]
             pairs = []
             for _ in range(args.repeats):
-                sb3 = trained_sps([sys.executable, "adversary.py", "--victim", path, *common], tree)
-                batched = trained_sps([sys.executable, "adversary.py", "--victim", path, "--learning-rate", *rates,
-                                       *common], ROOT)
-                pairs.append({"sb3_trainer_sps": sb3, "batched_sps": batched, "speedup": batched / sb3})
-                print(f"{victim}: K={k} batched {batched} SPS, SB3 trainer {sb3} SPS: {batched / sb3:.2f}x; "
-                      f"{batched / report['env_floor_sps']['unwrapped']:.0%} of the unwrapped env floor", flush=True)
-            entry["pairs"][k] = {"runs": pairs, "speedup": float(np.median([p["speedup"] for p in pairs])),
-                                 "batched_sps": float(np.median([p["batched_sps"] for p in pairs]))}
+                sb3 = None if args.skip_sb3 else trained_sps([sys.executable, "adversary.py", "--victim", path,
+                                                              *common], tree)
+                batched_flags = [sys.executable, "adversary.py", "--victim", path, "--learning-rate", *rates, *common]
+                batched = trained_sps(batched_flags, ROOT)
+                env_step = trained_sps([*batched_flags, "--env-step", "gymnasium"], ROOT)
+                pairs.append({"sb3_trainer_sps": sb3, "batched_sps": batched, "speedup": sb3 and batched / sb3,
+                              "gymnasium_step_sps": env_step, "env_step_speedup": batched / env_step})
+                against_sb3 = f", SB3 trainer {sb3} SPS: {batched / sb3:.2f}x" if sb3 else ""
+                print(f"{victim}: K={k} batched {batched} SPS{against_sb3}; with env.step {env_step} SPS: "
+                      f"{batched / env_step:.2f}x; {batched / report['env_floor_sps']['unwrapped']:.0%} of the "
+                      "unwrapped env floor", flush=True)
+            entry["pairs"][k] = {"runs": pairs, "speedup": None if args.skip_sb3 else float(np.median(
+                [p["speedup"] for p in pairs])), "batched_sps": float(np.median([p["batched_sps"] for p in pairs])),
+                "env_step_speedup": float(np.median([p["env_step_speedup"] for p in pairs]))}
             entry["victim_floor_sps"][str(16 * k)] = victim_floor(path, 16 * k)
         entry["speedup_at_grid_k_vs_sb3_trainer"] = entry["pairs"][grid_k]["speedup"]
         entry["grid_k_fraction_of_env_floor"] = entry["pairs"][grid_k]["batched_sps"] / \

@@ -65,10 +65,42 @@ def members(**per_config):
              **{name: values[k] for name, values in per_config.items()}} for k in range(count)]
 
 
-def victim_envs(victim, kappas, threshold=0.0, n=2, episode=7, eps=0.15, kind="sa-rl"):
+def victim_envs(victim, kappas, threshold=0.0, n=2, episode=7, eps=0.15, kind="sa-rl", env_step="auto"):
     generators = [torch.Generator().manual_seed(3) for _ in kappas]  # the same draws: the same episodes
     return adversary.VictimEnvs(victim, "HalfCheetah-v5", kind, adversary.normalized_ball(victim, eps),
-                                members(kappa=kappas, seed=[3] * len(kappas)), threshold, generators, n, episode)
+                                members(kappa=kappas, seed=[3] * len(kappas)), threshold, generators, n, episode,
+                                env_step)
+
+
+@pytest.mark.parametrize("kind", ["sa-rl", "pa-ad"])
+def test_the_batched_cheetah_step_gives_gymnasium_s_numbers_to_the_bit(kind, tiny_checkpoints):
+    """The adversaries' envs stepped all at once (step_cheetahs) and each by its own env.step, through two episode
+    ends: the same observations, rewards, dones, cuts and final observations, to the bit."""
+    victim, _, _, _ = victim_and_state(tiny_checkpoints["trident_ppo_lstm"])
+    runs = []
+    for env_step in ["auto", "gymnasium"]:
+        envs = victim_envs(victim, [0.0, 1.0], threshold=-1e9, episode=5, kind=kind, env_step=env_step)
+        assert envs.batched == (env_step == "auto")
+        rng, out = np.random.default_rng(2), [envs.reset()]
+        for _ in range(10):  # two episodes of 5
+            width = victim.obs_dim if kind == "sa-rl" else victim.act_dim
+            out += envs.step(torch.as_tensor(rng.uniform(-1.5, 1.5, (2, 2, width)), dtype=torch.float32))
+        runs.append(out)
+        envs.close()
+    assert runs[1][-3].all()  # the second episode ended at the last step
+    for batched, gymnasium in zip(*runs):
+        assert torch.equal(batched, gymnasium)
+
+
+def test_the_batched_step_is_not_used_where_it_would_differ(monkeypatch, tiny_checkpoints):
+    """Another env, or a batched step one ulp off gymnasium's reward: the check at start refuses it."""
+    assert not adversary.cheetah_step_agrees("Hopper-v5")
+    step = adversary.step_cheetahs
+    monkeypatch.setattr(adversary, "step_cheetahs", lambda envs, actions, obs: np.nextafter(step(envs, actions, obs),
+                                                                                            np.inf))
+    assert not adversary.cheetah_step_agrees("HalfCheetah-v5")
+    victim, _, _, _ = victim_and_state(tiny_checkpoints["trident_ppo_lstm"])
+    assert not victim_envs(victim, [0.0]).batched
 
 
 def test_the_adversarys_reward_is_minus_the_victims_env_reward(tiny_checkpoints):
