@@ -503,6 +503,8 @@ def train_ppo(args, members, paths, victim, info, threshold, run_dir, resumed):
         plumbing.restore_rng(resumed)
     envs = VictimEnvs(victim, info["env_id"], args.kind, normalized_ball(victim, args.eps), members, threshold,
                       generators, n, args.max_episode_steps, args.env_step)
+    print("env step: " + ("all envs at once (step_cheetahs, checked equal to env.step)" if envs.batched else
+                          "each env's own env.step"), flush=True)
     obs = envs.reset(seed_offset=global_step)  # a resumed run starts new episodes
     start = torch.ones(K, n)
     # the columns of params that are the value network's: they step at the member's value learning rate
