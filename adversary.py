@@ -320,11 +320,11 @@ def step_cheetahs(envs, actions, obs):
 def cheetah_step_agrees(env_id, num_envs=4, steps=300):
     """Whether step_cheetahs applies to env_id (gymnasium's HalfCheetah-v5, positions excluded, no rendering) and
     gives env.step's observations and rewards to the bit, on scratch envs stepped both ways with random actions."""
-    made = [gym.make(env_id).unwrapped for _ in range(2 * num_envs)]
-    env = made[0]
+    env = gym.make(env_id).unwrapped
     if type(env).__module__ != "gymnasium.envs.mujoco.half_cheetah_v5" or env.render_mode is not None \
             or not env._exclude_current_positions_from_observation:
         return False
+    made = [env, *(gym.make(env_id).unwrapped for _ in range(2 * num_envs - 1))]
     for i, scratch in enumerate(made):
         scratch.reset(seed=i % num_envs)
     rng, act_dim = np.random.default_rng(0), env.action_space.shape[0]
@@ -406,18 +406,13 @@ class VictimEnvs:
         self.length += 1
         if self.batched:  # HalfCheetah never terminates
             reward[:] = step_cheetahs(self.envs, victim_action, next_obs)
-            truncated[:] = self.length >= self.max_episode_steps
-            for i in np.flatnonzero(truncated):
-                final_obs[i] = next_obs[i]
-                next_obs[i] = self.envs[i].reset()[0]
         else:
             for i, env in enumerate(self.envs):
-                obs, reward[i], terminated[i], _, _ = env.step(victim_action[i])
-                truncated[i] = self.length[i] >= self.max_episode_steps and not terminated[i]
-                if terminated[i] or truncated[i]:
-                    final_obs[i] = obs
-                    obs, _ = env.reset()
-                next_obs[i] = obs
+                next_obs[i], reward[i], terminated[i], _, _ = env.step(victim_action[i])
+        truncated[:] = (self.length >= self.max_episode_steps) & ~terminated
+        for i in np.flatnonzero(terminated | truncated):
+            final_obs[i] = next_obs[i]
+            next_obs[i] = self.envs[i].reset()[0]
         flagged = self.flagged.numpy()
         self.victim_return += reward
         self.flags += flagged

@@ -82,8 +82,8 @@ def test_the_batched_cheetah_step_gives_gymnasium_s_numbers_to_the_bit(kind, tin
         envs = victim_envs(victim, [0.0, 1.0], threshold=-1e9, episode=5, kind=kind, env_step=env_step)
         assert envs.batched == (env_step == "auto")
         rng, out = np.random.default_rng(2), [envs.reset()]
+        width = victim.obs_dim if kind == "sa-rl" else victim.act_dim
         for _ in range(10):  # two episodes of 5
-            width = victim.obs_dim if kind == "sa-rl" else victim.act_dim
             out += envs.step(torch.as_tensor(rng.uniform(-1.5, 1.5, (2, 2, width)), dtype=torch.float32))
         runs.append(out)
         envs.close()
