@@ -63,7 +63,9 @@ def main(argv=None):
         plumbing.fail(f"{args.source}: holds no resume state (a stripped checkpoint: train on from the run's own)")
     script = importlib.import_module(algo)
     # a flag added to the script after the run was saved is not in its args: its resume takes the default
-    defaults = {f.name: f.default for f in dataclasses.fields(script.Args) if f.default is not dataclasses.MISSING}
+    defaults = {f.name: f.default if f.default is not dataclasses.MISSING else f.default_factory()
+                for f in dataclasses.fields(script.Args)
+                if f.default is not dataclasses.MISSING or f.default_factory is not dataclasses.MISSING}
     before, changes = {**defaults, **checkpoint["args"]}, {}
     for item in args.set:
         key, sep, text = item.partition("=")
