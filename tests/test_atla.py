@@ -420,3 +420,26 @@ def test_train_on_copies_a_run_with_new_flags_and_resume_goes_on_under_them(tiny
         err = capsys.readouterr().err
         assert e.value.code == 2 and message in err and len(err.strip().splitlines()) == 1
         assert not (tmp_path / "a.pt").exists()
+
+
+def test_train_on_gives_a_list_flag_missing_from_an_older_run_its_default_factory(tiny_checkpoints, tmp_path,
+                                                                                    monkeypatch):
+    """A flag whose default is a factory (adversary.py's list flags are) and that an older run's args lack still takes
+    its default, and --set can change it: the script is seen here with one such flag added to its Args."""
+    import dataclasses
+    import importlib
+    import runpy
+    import types
+    from typing import List
+
+    Args = dataclasses.make_dataclass("Args", [("extra", List[int], dataclasses.field(default_factory=lambda: [1]))],
+                                      bases=(atla.Args,))
+    variant = types.SimpleNamespace(Args=Args, check_args=lambda args: None)
+    real_import = importlib.import_module
+    monkeypatch.setattr(importlib, "import_module",
+                        lambda name: variant if name == "trident_atla" else real_import(name))
+    train_on = runpy.run_path(script(os.path.join("experiments", "train_on.py")))["main"]
+    train_on([tiny_checkpoints["trident_atla"], str(tmp_path / "kept.pt"), "--set", "adv_lag=1"])
+    train_on([tiny_checkpoints["trident_atla"], str(tmp_path / "set.pt"), "--set", "extra=[2, 3]"])
+    assert torch.load(tmp_path / "kept.pt", weights_only=True)["args"]["extra"] == [1]
+    assert torch.load(tmp_path / "set.pt", weights_only=True)["args"]["extra"] == [2, 3]
