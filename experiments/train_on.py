@@ -10,7 +10,6 @@ optimizer, normalizers, random states and iteration are copied as they are; the 
 checks its own."""
 import argparse
 import ast
-import dataclasses
 import importlib
 import os
 import sys
@@ -62,11 +61,10 @@ def main(argv=None):
     if not checkpoint.get("resume"):
         plumbing.fail(f"{args.source}: holds no resume state (a stripped checkpoint: train on from the run's own)")
     script = importlib.import_module(algo)
-    # a flag added to the script after the run was saved is not in its args: its resume takes the default
-    defaults = {f.name: f.default if f.default is not dataclasses.MISSING else f.default_factory()
-                for f in dataclasses.fields(script.Args)
-                if f.default is not dataclasses.MISSING or f.default_factory is not dataclasses.MISSING}
-    before, changes = {**defaults, **checkpoint["args"]}, {}
+    if not set(checkpoint["args"]) <= set(script.Args.__dataclass_fields__):
+        plumbing.fail(f"{args.source}: its args are not {algo}.py's flags")
+    # a flag added to the script after the run was saved is not in its args: Args gives it its default, as --resume
+    before, changes = vars(script.Args(**checkpoint["args"])), {}
     for item in args.set:
         key, sep, text = item.partition("=")
         if not sep or key not in before:

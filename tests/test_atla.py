@@ -407,13 +407,15 @@ def test_train_on_copies_a_run_with_new_flags_and_resume_goes_on_under_them(tiny
     torch.save(dict(before, args={k: v for k, v in before["args"].items() if k != "adv_lag"}), older)
     train_on([str(older), str(tmp_path / "older_leg.pt"), "--set", "adv_lag=2"])
     assert torch.load(tmp_path / "older_leg.pt", weights_only=True)["args"]["adv_lag"] == 2
-    stripped = tmp_path / "stripped.pt"
+    stripped, foreign = tmp_path / "stripped.pt", tmp_path / "foreign.pt"
     torch.save(dict(before, resume=None), stripped)
+    torch.save(dict(before, args={**before["args"], "no_such_flag": 1}), foreign)
     for argv, message in (([source, str(tmp_path / "a.pt"), "--set", "adv_lag=-1"], "--adv-lag must be"),
                           ([source, str(tmp_path / "a.pt"), "--set", "adv_lagg=1"], "not one of trident_atla.py"),
                           ([source, str(tmp_path / "a.pt"), "--set", "adv_lag=0.5"], "not a value of that flag"),
                           ([source, str(tmp_path / "a.pt"), "--set", "attack_space=pixels"], "not one of raw"),
                           ([str(stripped), str(tmp_path / "a.pt")], "holds no resume state"),
+                          ([str(foreign), str(tmp_path / "a.pt")], "its args are not trident_atla.py's flags"),
                           ([source, str(target)], "exists already")):
         with pytest.raises(SystemExit) as e:
             train_on(argv)
