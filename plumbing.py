@@ -77,6 +77,8 @@ def check_args(args):
         low, high = has["eps_range"]
         if not (math.isfinite(low) and math.isfinite(high) and 0 <= low <= high):
             fail(f"--eps-range must be two finite numbers 0 <= low <= high, got {has['eps_range']}")
+    if has.get("adv_final_reset") and not has.get("adv_final_iterations"):
+        fail("--adv-final-reset needs --adv-final-iterations > 0 (it resets the adversaries at that phase's start)")
     if "attacks" in has and not has["attacks"]:
         fail("--attacks needs at least one attack")
     if "num_steps" not in has:

@@ -188,6 +188,9 @@ class Args:
     """adversary-only iterations after the last agent update, the agent's weights and statistics held, so that
     adversary.pt ends as a real attack on the final agent (488: a fresh SA-RL's 1M steps; 0: none, ATLA's); their env
     steps come on top of --total-timesteps"""
+    adv_final_reset: bool = False
+    """if toggled, the adversaries start afresh (weights and optimizer) at the final phase's start, so that
+    adversary.pt ends as a fresh SA-RL adversary of --adv-final-iterations trained against the final agent"""
     adv_lag: int = 0
     """the agent's phases are attacked by the adversaries as they were this many cycles ago (0: as they are, ATLA's),
     so that each adversary phase trains against an agent that has not yet answered what it learns"""
@@ -740,6 +743,8 @@ if __name__ == "__main__":
         if (args.adv_reset_every and 0 < cycle < num_cycles and (num_cycles - cycle) % args.adv_reset_every == 0 and
                 (iteration - 1) % cycle_length == 0):  # at the cycle's start
             reset_adversaries(cycle)
+        if args.adv_final_reset and iteration == args.num_iterations + 1:  # the final phase: a fresh adversary
+            reset_adversaries(num_cycles)
         if args.adv_lag and (iteration - 1) % cycle_length == 0:  # this cycle's agent phase: the oldest snapshot
             snapshots = [*snapshots, [{k: v.clone() for k, v in a.state_dict().items()} for a in adversaries]]
             snapshots = snapshots[-(args.adv_lag + 1):]

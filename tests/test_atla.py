@@ -116,6 +116,7 @@ def test_each_phase_trains_its_own_side_and_resume_restores_the_adversary(tiny_c
     (["--adv-victim-actions", "max"], "adv-victim-actions"),
     (["--adv-final-iterations", "-2"], "--adv-final-iterations must be a finite number >= 0"),
     (["--adv-lag", "-1"], "--adv-lag must be a finite number >= 0"),
+    (["--adv-final-reset"], "--adv-final-reset needs --adv-final-iterations > 0"),
 ])
 def test_bad_adversary_flags_are_refused_in_one_line(flags, message, tmp_path, capsys, monkeypatch):
     monkeypatch.chdir(tmp_path)
@@ -194,19 +195,22 @@ def test_adv_victim_actions_mean_changes_only_what_the_adversary_learns_from(tmp
 
 def test_the_final_adversary_phase_trains_the_adversary_alone_against_the_agent_held_as_it_ended(tmp_path):
     """--adv-final-iterations 2 after a run of two cycles: the agent ends bit for bit as the run without them, its
-    observation statistics included (eval.py holds them too), and the adversary goes on learning for 2 more phases."""
+    observation statistics included (eval.py holds them too), and the adversary goes on learning for 2 more phases;
+    with --adv-final-reset it starts afresh there, so it ends with those 2 phases' Adam steps alone."""
     flags = [*TINY_FLAGS["trident_atla"][:-6], "--adv-update-epochs", "1", "--accel", "off", "--clean-share", "0",
              "--total-timesteps", "512"]
     ends = {}
-    for extra in ("0", "2"):
-        path, printed = finished_run([*flags, "--adv-final-iterations", extra], tmp_path / extra)
-        assert f"iter {4 + int(extra)}/{4 + int(extra)} adversary step {(4 + int(extra)) * 128}" in printed
-        ends[extra] = torch.load(path, weights_only=True)
-    assert all(torch.equal(v, ends["2"]["state_dict"][k]) for k, v in ends["0"]["state_dict"].items())
-    steps = [int(ends[extra]["resume"]["adversary_optimizers"][0]["state"][0]["step"]) for extra in ("0", "2")]
-    assert steps == [2 * 32, 4 * 32]  # 32 minibatches x 1 epoch per adversary phase
-    adversaries = [ends[extra]["resume"]["adversaries"][0] for extra in ("0", "2")]
-    assert any(not torch.equal(adversaries[0][k], adversaries[1][k]) for k in adversaries[0])
+    for name, final, extra in (("none", 0, []), ("final", 2, []), ("reset", 2, ["--adv-final-reset"])):
+        path, printed = finished_run([*flags, "--adv-final-iterations", str(final), *extra], tmp_path / name)
+        assert f"iter {4 + final}/{4 + final} adversary step {(4 + final) * 128}" in printed
+        ends[name] = torch.load(path, weights_only=True)
+    assert all(torch.equal(v, ends[name]["state_dict"][k]) for name in ("final", "reset")
+               for k, v in ends["none"]["state_dict"].items())
+    steps = [int(ends[name]["resume"]["adversary_optimizers"][0]["state"][0]["step"]) for name in ends]
+    assert steps == [2 * 32, 4 * 32, 2 * 32]  # 32 minibatches x 1 epoch per adversary phase
+    adversaries = [ends[name]["resume"]["adversaries"][0] for name in ends]
+    assert all(any(not torch.equal(a[k], b[k]) for k in a) for a, b in
+               ((adversaries[0], adversaries[1]), (adversaries[1], adversaries[2])))
 
 
 def test_adv_lag_attacks_the_agents_phases_with_the_adversary_as_it_was_cycles_ago(tmp_path):
