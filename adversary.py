@@ -745,7 +745,7 @@ def setup(argv=None):
                 run_args = resumed["run"]["args"]
             except Exception as e:
                 plumbing.fail(f"--resume {args.resume}: its run state {path} is not readable ({type(e).__name__})")
-        if not isinstance(run_args, dict) or not set(run_args) <= set(Args.__dataclass_fields__):
+        if not plumbing.are_flags_of(run_args, Args):
             plumbing.fail(f"--resume {args.resume}: written by an older adversary.py; train it anew")
         budget = run_args["total_timesteps"]
         if train_on and args.total_timesteps < budget:

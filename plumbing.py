@@ -306,6 +306,12 @@ def load_agent(path, algo, Agent, checkpoint=None):
     return agent.eval(), checkpoint
 
 
+def are_flags_of(saved_args, Args):
+    """Whether a checkpoint's saved args are flags of this Args (a flag added since may be missing: it takes its
+    default), so that Args(**saved_args) rebuilds them."""
+    return isinstance(saved_args, dict) and set(saved_args) <= set(Args.__dataclass_fields__)
+
+
 def load_resume(path, algo, Args):
     """The checkpoint --resume names, or one line and exit 2 if this script cannot go on from it."""
     try:
@@ -314,7 +320,7 @@ def load_resume(path, algo, Args):
         fail(f"--resume {path}: not a readable checkpoint ({type(e).__name__})")
     if not isinstance(checkpoint, dict) or checkpoint.get("algo") != algo or not checkpoint.get("resume"):
         fail(f"--resume {path}: not a resumable {algo} checkpoint")
-    if not isinstance(checkpoint.get("args"), dict) or not set(checkpoint["args"]) <= set(Args.__dataclass_fields__):
+    if not are_flags_of(checkpoint.get("args"), Args):
         fail(f"--resume {path}: its args are not this script's flags")
     return checkpoint
 

@@ -61,7 +61,7 @@ def main(argv=None):
     if not checkpoint.get("resume"):
         plumbing.fail(f"{args.source}: holds no resume state (a stripped checkpoint: train on from the run's own)")
     script = importlib.import_module(algo)
-    if not set(checkpoint["args"]) <= set(script.Args.__dataclass_fields__):
+    if not plumbing.are_flags_of(checkpoint["args"], script.Args):
         plumbing.fail(f"{args.source}: its args are not {algo}.py's flags")
     # a flag added to the script after the run was saved is not in its args: Args gives it its default, as --resume
     before, changes = vars(script.Args(**checkpoint["args"])), {}
