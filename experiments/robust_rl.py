@@ -2,13 +2,13 @@
 victim under eval.py --protocol robust-rl with all of its adversaries, the paper's own setting beside it, and the
 table.
 
-    python experiments/robust_rl.py train results/checkpoints/sb3_baseline_seed1_1M.pt ... [--grid even] [--jobs 2] \
-        [--groups G]
-    python experiments/robust_rl.py eval results/checkpoints/sb3_baseline_seed1_1M.pt ... [--grid even]
+    python experiments/robust_rl.py train results/checkpoints/sb3_baseline_seed1_1M.pt ... [--jobs 2] [--groups G]
+    python experiments/robust_rl.py eval results/checkpoints/sb3_baseline_seed1_1M.pt ...
     python experiments/robust_rl.py table
 
-Two grids. `even` is the same list of configurations for every victim (docs/robustness.md, "The grids"), in
-results/robust_rl/even/; `reduced` is the smaller one the committed table was measured with, in results/robust_rl/.
+Two grids. `even` (the default) is the same list of configurations for every victim (docs/robustness.md, "The
+grids"), in results/robust_rl/even/; `reduced` is the smaller, uneven one measured first, in results/robust_rl/,
+which the study's rows keep.
 train writes <folder>/adversaries/<victim>__<config>.{pt,png} (the checkpoint stripped of its resume state) and one
 <victim>__<group>.log per group; a group whose adversaries are all there is skipped, and a group stopped part way
 resumes from its run folder, so a run can be stopped and started again. The even grid's convergence rule: a PPO
@@ -16,7 +16,7 @@ group in which any adversary's victim return still fell by more than 5% of the v
 episodes, <folder>/natural/) over its last 10% of steps trains on, all its members in step, to 2M steps, once.
 eval writes <folder>/<victim>.json (the protocol: eps 0.15 normalized, every step, 50 episodes) and
 <victim>_paper.json (raw eps 0.15 at p 0.3, the same episodes). table writes results/tables/robust_rl.md from the
-reduced grid's files, or results/tables/robust_rl_even.md from the even grid's (--grid even).
+even grid's files, or results/tables/robust_rl_reduced.md from the reduced grid's (--grid reduced).
 """
 import argparse
 import glob
@@ -234,7 +234,7 @@ if __name__ == "__main__":
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("step", choices=["train", "eval", "table"])
     parser.add_argument("victims", nargs="*")
-    parser.add_argument("--grid", choices=list(FOLDERS), default="reduced")
+    parser.add_argument("--grid", choices=list(FOLDERS), default="even")
     parser.add_argument("--groups", nargs="+", help="only these groups of the grid (default: all)")
     parser.add_argument("--jobs", type=int, default=2)
     parser.add_argument("--workers", type=int, default=2)

@@ -1,10 +1,12 @@
-"""results/tables/robust_rl.{md,json,png} from results/robust_rl/<victim>.json (eval.py --protocol robust-rl; with
-<victim>_more*.json: adversaries evaluated later with the protocol's settings, on the same episodes) and
-<victim>_paper.json (the paper's raw eps 0.15 at p 0.3): per model and seed, the natural return, each attack (RS,
-SA-RL: the minimum over the grid's final adversaries), the worst case and the attack that reached it, recall at the
-calibrated threshold per attack, the median agent per model beside the published HalfCheetah-v2 numbers.
+"""The robust-RL table. even_main: results/tables/robust_rl.{md,json,png} from results/robust_rl/even/<victim>.json,
+every row under the one even grid (each column's strongest adversary, mean ± standard error, the convergence rule's
+marks, the blind worst case and the one with the detector-aware attack, the median agent per model). main: the
+earlier reduced grid's table, results/tables/robust_rl_reduced.{md,json,png}, from results/robust_rl/<victim>.json
+(with <victim>_more*.json: adversaries evaluated later on the same episodes, and <victim>_paper.json: the paper's raw
+eps 0.15 at p 0.3), which the study's rows keep.
 
-    python experiments/robust_rl.py table
+    python experiments/robust_rl.py table              # the table
+    python experiments/robust_rl.py table --grid reduced
 """
 import glob
 import json
@@ -16,7 +18,7 @@ import torch
 
 ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 OUT = os.path.join(ROOT, "results", "robust_rl")
-TABLE = os.path.join(ROOT, "results", "tables", "robust_rl")
+TABLE = os.path.join(ROOT, "results", "tables", "robust_rl_reduced")
 MODELS = {  # model -> the victims' checkpoint names, seeds 1-3
     "SB3 PPO (clean)": [f"sb3_baseline_seed{s}_1M" for s in (1, 2, 3)],
     "TRIDENT (default)": [f"trident_ppo_lstm_seed{s}_2M" for s in (1, 2, 3)],
@@ -41,7 +43,7 @@ STUDY = [  # trident_atla on seed 1, one choice changed at a time: (what changed
 ]
 GRADIENT = ("random", "critic", "pgd", "mad")
 EVEN = os.path.join(ROOT, "results", "robust_rl", "even")  # experiments/robust_rl.py --grid even writes here
-EVEN_TABLE = os.path.join(ROOT, "results", "tables", "robust_rl_even")
+EVEN_TABLE = os.path.join(ROOT, "results", "tables", "robust_rl")
 RELEASED = {  # the robust-RL line's released agents (../shared/reference/released_models/): model -> file name
     "vanilla PPO (MLP)": "model-ppo-halfcheetah",
     "SA-PPO, convex (MLP)": "model-sappo-convex-halfcheetah",
@@ -315,10 +317,10 @@ def cell(a):
 
 
 def even_main():
-    """results/tables/robust_rl_even.{md,json,png}: every row under the even grid."""
+    """results/tables/robust_rl.{md,json,png}: every row under the even grid."""
     names = {**EVEN_MODELS, **{f"{m}, released (v2-trained), measured here": [f] for m, f in RELEASED.items()}}
     models = {m: [even_row(v) for v in victims] for m, victims in names.items()}
-    lines = ["# The robust-RL table under the even grid", "",
+    lines = ["# The robust-RL table: every row under the even grid", "",
              "HalfCheetah-v5, eps 0.15 in each victim's running-normalized units, every step attacked, the victim's "
              "mean action, the same 50 episodes for every row (`eval.py --protocol robust-rl`). Every victim gets "
              "the same grid of learned adversaries (`experiments/robust_rl.py --grid even`; docs/robustness.md, "
@@ -385,7 +387,7 @@ def even_main():
 
 def main():
     models = {m: [model_row(v) for v in victims] for m, victims in MODELS.items()}
-    lines = ["# TRIDENT in the robust-RL table", "",
+    lines = ["# The robust-RL table under the reduced grid (superseded by robust_rl.md; the study keeps it)", "",
              "HalfCheetah-v5, eps 0.15 in each victim's running-normalized units, every step attacked, the victim's "
              "mean action, 50 episodes (`eval.py --protocol robust-rl`); RS and SA-RL: the lowest mean return over "
              "the grid's final adversaries (`experiments/robust_rl.py`). \"not run\": no evaluation yet.", "",
@@ -407,8 +409,8 @@ def main():
               "that victim yet; \"learned adversaries\" counts the RS, SA-RL and PA-AD adversaries a row's minima are "
               "over (the reduced grid: 4 SA-RL, PA-AD and 3 RS, and the detector-aware SA-RL for a victim with a "
               "detector; seed 1 of TRIDENT also has two 2M-step SA-RL ones, and SB3 seed 1's PA-AD ran 2M steps). "
-              "Rows with more draws look worse for that alone: results/tables/robust_rl_even.md gives every victim "
-              "the same grid."]
+              "Rows with more draws look worse for that alone: results/tables/robust_rl.md gives every victim the "
+              "same grid."]
     lines += ["", "Recall of the detector at its calibrated threshold (1% of clean calibration steps flagged), of each "
               "column's strongest adversary (a weaker one of the same kind can be flagged less often):", "",
               "| model | seed | " + " | ".join(COLUMNS) + " |",
