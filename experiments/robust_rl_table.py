@@ -502,4 +502,4 @@ def main():
 
 
 if __name__ == "__main__":
-    main()
+    even_main()  # the table; main() writes the reduced grid's
