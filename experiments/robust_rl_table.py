@@ -390,7 +390,8 @@ def main():
     lines = ["# The robust-RL table under the reduced grid (superseded by robust_rl.md; the study keeps it)", "",
              "HalfCheetah-v5, eps 0.15 in each victim's running-normalized units, every step attacked, the victim's "
              "mean action, 50 episodes (`eval.py --protocol robust-rl`); RS and SA-RL: the lowest mean return over "
-             "the grid's final adversaries (`experiments/robust_rl.py`). \"not run\": no evaluation yet.", "",
+             "the grid's final adversaries (`experiments/robust_rl.py --grid reduced`). \"not run\": no evaluation "
+             "yet.", "",
              "| model | seed | natural | " + " | ".join(COLUMNS) + " | worst case (attack) | learned adversaries |",
              "| --- | --- | --- | " + " | ".join("---" for _ in COLUMNS) + " | --- | --- |"]
     for model, rows in models.items():
