@@ -64,7 +64,7 @@ EVEN_MODELS = {**MODELS,  # and the rows measured under the even grid only: trid
                    f"trident_atla_lag25_seed{s}_12M" for s in (1, 2, 3)],
                # the recipe's study, seed 1: one part of it left out
                "the SA regularizer without the co-trained adversary "
-               "(trident_atla --adv-share 0 --adversary-iterations 0, 5M, seed 1)": ["trident_atla_sa_only_seed1_5M"]}
+               "(trident_atla --adv-share 0 --adversary-iterations 0, 5M)": ["trident_atla_sa_only_seed1_5M"]}
 # the convergence rule: an adversary whose victim's return still falls by more than FALL_SHARE of the natural return
 # over its last 10% of steps trains on (experiments/robust_rl.py), and is marked in the table if it still falls
 FALL_SHARE = 0.05
@@ -337,7 +337,7 @@ def even_main():
              "| --- | --- | --- | " + " | ".join("---" for _ in COLUMNS[:-1]) + " | --- | --- | --- | --- |"]
     for model, rows in models.items():
         for seed, row in enumerate(rows, 1):
-            shown = seed if len(names[model]) > 1 else "-"
+            shown = seed if model in EVEN_MODELS else "-"  # a released agent is one file, with no seed of ours
             if row is None:
                 lines.append(f"| {model} | {shown} | not run | " + " | ".join("" for _ in COLUMNS) + " | | | |")
                 continue
