@@ -56,8 +56,8 @@ RELEASED = {  # the robust-RL line's released agents (../shared/reference/releas
 }
 EVEN_MODELS = {**MODELS,  # and the rows measured under the even grid only: trident_atla by ATLA's whole recipe
                "TRIDENT by ATLA's recipe (trident_atla, 10M steps)": [f"trident_atla_seed{s}_10M" for s in (1, 2, 3)],
-               "TRIDENT by ATLA's recipe, 4 co-trained adversaries (--adv-population 4, 10M)": [
-                   f"trident_atla_pop4_seed{s}_10M" for s in (1, 2, 3)],
+               "TRIDENT by ATLA's recipe, 4 co-trained adversaries (--adv-population 4, 10M)": [  # one seed
+                   "trident_atla_pop4_seed1_10M"],
                "TRIDENT by ATLA's recipe, then 1M steps with --adv-lag 25 (11M)": [
                    f"trident_atla_lag25_seed{s}_11M" for s in (1, 2, 3)],
                "TRIDENT by ATLA's recipe, then 2M steps with --adv-lag 25 (12M)": [
