@@ -212,7 +212,7 @@ def figure(table_json, png, grid="the reduced grid"):
     ax.set_yticks(range(len(models)))
     ax.set_yticklabels([textwrap.fill(m.replace(", released (v2-trained), measured here", " (released)"), 48,
                                       break_on_hyphens=False)
-                        for m in models], fontsize=7)  # a long name on two lines, not cut at the figure's edge
+                        for m in models], fontsize=7)  # a long name wrapped, not cut at the figure's edge
     ax.set_ylim(max(len(models), 4) - 0.4, -0.6)  # the first model on top
     ax.axvline(0, color="black", lw=0.5)
     ax.set_xlabel("return, 50 episodes (median bar, seeds as points)", fontsize=8)
